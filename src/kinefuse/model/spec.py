@@ -1,0 +1,261 @@
+"""The TOML body-model spec (FORMATS.md): parse, validate, build a :class:`Body`.
+
+Every rejection is a :class:`SpecError` whose message is one line naming the file and the field, e.g.
+``arm.toml: segments[3] ('forearm').parent: unknown parent 'uperarm'``. Sensor tables are validated by
+``kinefuse.sensors`` (which knows the sensor types); this module keeps them as raw tables.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .body import Body, Segment
+from .joints import DEFAULT_COORDS, JOINT_TYPES, Joint
+
+BUILTIN_MODELS = ("arm7", "fullbody")
+
+_SEGMENT_KEYS = {
+    "name", "parent", "joint", "offset", "offset_std", "frame", "initial", "initial_std",
+    "sequence", "axis", "coords", "jerk_std", "range",
+}
+_MODEL_KEYS = {"name", "gravity", "magnetic_field", "description"}
+_TOP_KEYS = {"model", "segments", "sensors", "estimation"}
+
+
+class SpecError(ValueError):
+    """A model spec, recording or option that cannot be used; the message names the file and field."""
+
+
+@dataclass(frozen=True, eq=False)
+class ModelSpec:
+    """A parsed spec: the body, and the sensor and estimation tables still raw (validated later)."""
+
+    body: Body
+    sensors: tuple[dict[str, Any], ...]
+    estimation: dict[str, Any]
+    raw: dict[str, Any] = field(repr=False)
+    source: str = "<spec>"
+
+
+def read_toml(path: str | Path, what: str = "file") -> dict[str, Any]:
+    """Read a TOML file; a syntax error becomes a one-line :class:`SpecError` with the line number."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise SpecError(f"{path}: no such {what}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{path}: invalid TOML: {e}") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as e:
+        raise SpecError(f"{path}: cannot read: {e}") from None
+
+
+def builtin_path(name: str) -> Path:
+    return Path(str(resources.files("kinefuse.model") / "builtin" / f"{name}.toml"))
+
+
+def load_spec(source: str | Path) -> ModelSpec:
+    """Load a spec from a TOML file or a built-in name (``arm7``, ``fullbody``)."""
+    if isinstance(source, str) and source in BUILTIN_MODELS:
+        path = builtin_path(source)
+        return parse_spec(read_toml(path, "model"), source=f"{source} (built-in)")
+    path = Path(source)
+    if not path.exists() and not path.suffix:
+        raise SpecError(
+            f"{source}: no such model file, and not a built-in model ({', '.join(BUILTIN_MODELS)})"
+        )
+    return parse_spec(read_toml(path, "model file"), source=str(path))
+
+
+class _Where:
+    """Builds the one-line location prefix of an error."""
+
+    def __init__(self, source: str, path: str):
+        self.source, self.path = source, path
+
+    def err(self, key: str | None, msg: str) -> SpecError:
+        loc = self.path if key is None else (f"{self.path}.{key}" if self.path else key)
+        return SpecError(f"{self.source}: {loc}: {msg}")
+
+
+def check_name(w: _Where, key: str, value: Any) -> str:
+    if not isinstance(value, str) or not value:
+        raise w.err(key, f"must be a non-empty string, got {value!r}")
+    if "." in value:
+        raise w.err(key, f"{value!r} must not contain dots (dots separate names in column headers)")
+    if not re.fullmatch(r"[A-Za-z0-9_\-]+", value):
+        raise w.err(key, f"{value!r} may contain only letters, digits, '_' and '-'")
+    return value
+
+
+def vector(w: _Where, table: dict, key: str, n: int, default=None, nonneg: bool = False,
+           scalar_ok: bool = False) -> np.ndarray:
+    """A length-``n`` vector of finite numbers (a scalar is broadcast when ``scalar_ok``)."""
+    if key not in table:
+        if default is None:
+            raise w.err(key, "is required")
+        return np.broadcast_to(np.asarray(default, dtype=float), (n,)).copy()
+    value = table[key]
+    if scalar_ok and isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = [value] * n
+    if not isinstance(value, list) or not all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
+    ):
+        kind = "a number or a list" if scalar_ok else "a list"
+        raise w.err(key, f"must be {kind} of {n} numbers, got {value!r}")
+    if len(value) != n:
+        raise w.err(key, f"must have {n} values, got {len(value)}")
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise w.err(key, f"must be finite, got {value!r}")
+    if nonneg and np.any(arr < 0):
+        raise w.err(key, f"must be >= 0, got {value!r}")
+    return arr
+
+
+def number(w: _Where, table: dict, key: str, default=None, positive: bool = False,
+           nonneg: bool = False) -> float | None:
+    if key not in table:
+        if default is None and not (positive or nonneg):
+            raise w.err(key, "is required")
+        return default
+    value = table[key]
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise w.err(key, f"must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise w.err(key, f"must be > 0, got {value!r}")
+    if nonneg and value < 0:
+        raise w.err(key, f"must be >= 0, got {value!r}")
+    return float(value)
+
+
+def _joint(w: _Where, t: dict) -> Joint:
+    jtype = t.get("joint")
+    if jtype not in JOINT_TYPES:
+        raise w.err("joint", f"unknown joint type {jtype!r} (one of {', '.join(JOINT_TYPES)})")
+    sequence, axis = "", (0.0, 1.0, 0.0)
+    if jtype == "euler":
+        sequence = t.get("sequence")
+        if not isinstance(sequence, str) or not re.fullmatch(r"[xyz]{1,3}", sequence):
+            raise w.err("sequence", f"euler joints need 1 to 3 axes of 'xyz', got {sequence!r}")
+        default = tuple(sequence)
+    else:
+        if "sequence" in t:
+            raise w.err("sequence", f"only euler joints have a sequence (this is a {jtype} joint)")
+        default = DEFAULT_COORDS[jtype]
+    if jtype == "hinge":
+        a = vector(w, t, "axis", 3, default=[0.0, 1.0, 0.0])
+        norm = float(np.linalg.norm(a))
+        if norm < 1e-9:
+            raise w.err("axis", "must be a nonzero vector")
+        axis = tuple(float(x) for x in a / norm)
+    elif "axis" in t:
+        raise w.err("axis", f"only hinge joints have an axis (this is a {jtype} joint)")
+    if "coords" in t:
+        coords = t["coords"]
+        if not isinstance(coords, list) or len(coords) != len(default):
+            raise w.err("coords", f"must list {len(default)} coordinate names for a {jtype} joint, got {coords!r}")
+        for i, c in enumerate(coords):
+            check_name(w, f"coords[{i}]", c)
+        coords = tuple(coords)
+    else:
+        coords = default
+    if len(set(coords)) != len(coords):
+        raise w.err("coords", f"coordinate names repeat {list(coords)}; give distinct names with coords = [...]")
+    return Joint(jtype, coords, sequence, axis)
+
+
+def parse_spec(data: dict[str, Any], source: str = "<spec>") -> ModelSpec:
+    """Validate a spec already read from TOML and build the body."""
+    top = _Where(source, "")
+    for key in data:
+        if key not in _TOP_KEYS:
+            raise top.err(key, f"unknown table (expected {', '.join(sorted(_TOP_KEYS))})")
+    model = data.get("model", {})
+    if not isinstance(model, dict):
+        raise top.err("model", "must be a table")
+    wm = _Where(source, "model")
+    for key in model:
+        if key not in _MODEL_KEYS:
+            raise wm.err(key, f"unknown field (expected {', '.join(sorted(_MODEL_KEYS))})")
+    default_name = re.sub(r"[^A-Za-z0-9_\-]", "_", Path(source).stem).strip("_") or "model"
+    name = check_name(wm, "name", model.get("name", default_name))
+    gravity = vector(wm, model, "gravity", 3, default=[0.0, 0.0, -9.81])
+    mag = vector(wm, model, "magnetic_field", 3) if "magnetic_field" in model else None
+
+    tables = data.get("segments")
+    if not isinstance(tables, list) or not tables:
+        raise top.err("segments", "at least one [[segments]] table is required")
+    segments: list[Segment] = []
+    index: dict[str, int] = {}
+    all_names = {t.get("name") for t in tables if isinstance(t, dict)}
+    for i, t in enumerate(tables):
+        label = f"segments[{i}]"
+        if isinstance(t, dict) and isinstance(t.get("name"), str):
+            label += f" ({t['name']!r})"
+        w = _Where(source, label)
+        if not isinstance(t, dict):
+            raise w.err(None, "must be a table")
+        for key in t:
+            if key not in _SEGMENT_KEYS:
+                raise w.err(key, f"unknown field (expected one of {', '.join(sorted(_SEGMENT_KEYS))})")
+        sname = check_name(w, "name", t.get("name"))
+        if sname == "world":
+            raise w.err("name", "'world' is reserved for the parent of a root segment")
+        if sname in index:
+            raise w.err("name", f"duplicate segment name {sname!r}")
+        parent = t.get("parent", "world")
+        if parent == "world":
+            pidx = -1
+        elif parent in index:
+            pidx = index[parent]
+        elif parent == sname:
+            raise w.err("parent", f"segment {sname!r} cannot be its own parent")
+        elif parent in all_names:
+            raise w.err("parent", f"parent {parent!r} is listed after its child; list parents first")
+        else:
+            raise w.err("parent", f"unknown parent {parent!r}")
+        joint = _joint(w, t)
+        n = joint.ncoords
+        rng = None
+        if "range" in t:
+            r = t["range"]
+            ok = isinstance(r, list) and len(r) == n and all(
+                isinstance(p, list) and len(p) == 2 and all(isinstance(x, (int, float)) for x in p)
+                and p[0] < p[1] for p in r)
+            if not ok:
+                raise w.err("range", f"must list {n} [low, high] pairs with low < high, got {r!r}")
+            rng = np.asarray(r, dtype=float)
+        segments.append(
+            Segment(
+                name=sname,
+                parent=pidx,
+                joint=joint,
+                offset=vector(w, t, "offset", 3, default=[0.0, 0.0, 0.0]),
+                offset_std=vector(w, t, "offset_std", 3, default=0.0, nonneg=True, scalar_ok=True),
+                frame=vector(w, t, "frame", 3, default=[0.0, 0.0, 0.0]),
+                initial=vector(w, t, "initial", n, default=0.0, scalar_ok=n == 1),
+                initial_std=vector(w, t, "initial_std", n, default=1.0, nonneg=True, scalar_ok=True),
+                jerk_std=number(w, t, "jerk_std", positive=True),
+                range=rng,
+            )
+        )
+        index[sname] = i
+    body = Body(name, tuple(segments), gravity, mag)
+
+    sensors = data.get("sensors", [])
+    if not isinstance(sensors, list) or not all(isinstance(s, dict) for s in sensors):
+        raise top.err("sensors", "must be a list of [[sensors]] tables")
+    estimation = data.get("estimation", {})
+    if not isinstance(estimation, dict):
+        raise top.err("estimation", "must be a table")
+    return ModelSpec(body, tuple(sensors), estimation, data, source)

@@ -1,0 +1,43 @@
+"""Magnetometer: reading ``x y z`` = ``R_sᵀ R_kᵀ m``, ``m`` the model's magnetic field (world frame)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model import rotations as rot
+from .base import (Jacobian, Sensor, check_fields, common, param_block, reject_position_std, scalar_noise,
+                   segment_of)
+
+
+@dataclass(eq=False)
+class Magnetometer(Sensor):
+    kind = "magnetometer"
+    components = ("x", "y", "z")
+    param_names = ("rotation.x", "rotation.y", "rotation.z")
+    blocks = ("q", "params")
+    spec_fields = frozenset({"position", "position_std", "rotation", "rotation_std"})
+
+    def predict(self, body, kin, params):
+        m = rot.tmatvec(kin.R[..., self.segment, :, :], body.magnetic_field)
+        return rot.tmatvec(rot.exp(params[..., 0:3]), m)
+
+    def jacobian(self, body, state, kin, params, z=None):
+        k, n = self.segment, body.ncoords
+        M = rot.exp(params[0:3]).T @ kin.R[k].T
+        chain = body.chain_coords[k]
+        Hq = np.zeros((3, n))
+        Hq[:, chain] = -M @ rot.cross(kin.h[chain], body.magnetic_field).T
+        y = M @ body.magnetic_field
+        return Jacobian(q=Hq, params=rot.hat(y) @ rot.right_jacobian(params[0:3]))
+
+    @classmethod
+    def from_spec(cls, table, body, w):
+        check_fields(cls, table, w)
+        if body.magnetic_field is None:
+            raise w.err("type", "a magnetometer needs the field of the earth: set [model] magnetic_field")
+        reject_position_std(cls, table, w)
+        rm, rs = param_block(table, w, "rotation", 3, [0.0, 0.0, 0.0])
+        return cls(segment=segment_of(table, body, w), mean=rm, std=rs, noise=scalar_noise(table, w, 3),
+                   **common(table, w))

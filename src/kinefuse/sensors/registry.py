@@ -1,0 +1,87 @@
+"""Sensor types by name, and the model (body + sensors) built from a spec."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..model.body import Body
+from ..model.spec import ModelSpec, SpecError, _Where, load_spec, parse_spec
+from .accel import Accel
+from .base import Sensor
+from .goniometer import Goniometer
+from .gyro import Gyro
+from .magnetometer import Magnetometer
+from .marker import Marker
+from .orientation import Orientation
+from .pose import Pose
+
+SENSOR_TYPES: dict[str, type[Sensor]] = {
+    cls.kind: cls for cls in (Marker, Pose, Gyro, Accel, Magnetometer, Orientation, Goniometer)
+}
+
+
+def register_sensor_type(cls: type[Sensor]) -> type[Sensor]:
+    """Make a user-defined sensor type usable in specs as ``type = cls.kind`` (usable as a decorator)."""
+    if not cls.kind or not cls.components:
+        raise ValueError("a sensor type needs a kind and its reading components")
+    SENSOR_TYPES[cls.kind] = cls
+    return cls
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """A body with its sensors and the raw ``[estimation]`` options, as loaded from a spec."""
+
+    body: Body
+    sensors: tuple[Sensor, ...]
+    estimation: dict[str, Any] = field(default_factory=dict)
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    source: str = "<spec>"
+
+    def sensor(self, name: str) -> Sensor:
+        for s in self.sensors:
+            if s.name == name:
+                return s
+        raise KeyError(f"no sensor named {name!r}")
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """Every recording column the model's sensors read, in sensor order."""
+        return tuple(c for s in self.sensors for c in s.columns)
+
+
+def build_sensors(body: Body, tables: tuple[dict, ...], source: str) -> tuple[Sensor, ...]:
+    sensors: list[Sensor] = []
+    seen: set[str] = set()
+    for i, t in enumerate(tables):
+        label = f"sensors[{i}]" + (f" ({t['name']!r})" if isinstance(t.get("name"), str) else "")
+        w = _Where(source, label)
+        kind = t.get("type")
+        if kind not in SENSOR_TYPES:
+            raise w.err("type", f"unknown sensor type {kind!r} (one of {', '.join(SENSOR_TYPES)})")
+        sensor = SENSOR_TYPES[kind].from_spec(t, body, w)
+        if sensor.name in seen:
+            raise w.err("name", f"duplicate sensor name {sensor.name!r}")
+        seen.add(sensor.name)
+        sensors.append(sensor)
+    return tuple(sensors)
+
+
+def build_model(spec: ModelSpec) -> Model:
+    return Model(spec.body, build_sensors(spec.body, spec.sensors, spec.source), spec.estimation, spec.raw,
+                 spec.source)
+
+
+def load_model(source: str | Path | dict) -> Model:
+    """Load a model from a TOML file, a built-in name (``arm7``, ``fullbody``) or an already-parsed dict.
+
+    Raises :class:`~kinefuse.model.spec.SpecError` (one line naming the file and field) for a bad spec.
+    """
+    if isinstance(source, dict):
+        return build_model(parse_spec(source))
+    return build_model(load_spec(source))
+
+
+__all__ = ["Model", "SENSOR_TYPES", "SpecError", "build_model", "load_model", "register_sensor_type"]
