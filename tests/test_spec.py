@@ -290,12 +290,18 @@ def test_directory_is_not_a_model(tmp_path):
     expect_error(d, None)
 
 
-@pytest.mark.xfail(strict=True, reason="loader bug: the default model name (the file's stem) is validated as if "
-                   "the user had written it")
 @pytest.mark.parametrize("filename", ["arm.v2.toml", "my arm.toml"])
 def test_default_name_from_any_file_name(tmp_path, filename):
-    path = write(tmp_path, render(model=None), name=filename)
-    assert load_spec(path).body.nsegments == 4
+    """Without [model] name the name comes from the file name, made valid; a name the user did not write is
+    never an error."""
+    body = load_spec(write(tmp_path, render(model=None), name=filename)).body
+    assert body.nsegments == 4
+    assert body.name and "." not in body.name and " " not in body.name
+
+
+def test_default_name_from_dict():
+    model = load_model({"segments": [{"name": "a", "joint": "fixed"}]})
+    assert model.body.name and "<" not in model.body.name
 
 
 # ------------------------------------------------------------------------------------------ valid specs

@@ -14,6 +14,8 @@ Jacobian is ``Jr(r) = Jl(-r) = Jl(r)^T`` with ``exp(r + d) = exp(r) exp(Jr(r) d)
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # Below this angle (rad) the closed forms lose digits to cancellation and the Taylor series take over.
@@ -24,6 +26,9 @@ _SERIES_TERMS = 12
 def hat(v: np.ndarray) -> np.ndarray:
     """Skew-symmetric matrix ``[v]x`` with ``hat(v) @ u == cross(v, u)``; ``(..., 3) -> (..., 3, 3)``."""
     v = np.asarray(v, dtype=float)
+    if v.ndim == 1:
+        x, y, w = v.tolist()
+        return np.array([[0.0, -w, y], [w, 0.0, -x], [-y, x, 0.0]])
     z = np.zeros(v.shape[:-1])
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
     return np.stack(
@@ -33,6 +38,10 @@ def hat(v: np.ndarray) -> np.ndarray:
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis, broadcast (faster than ``np.cross`` for small arrays)."""
+    if a.ndim == 1 and b.ndim == 1:
+        a0, a1, a2 = a.tolist()
+        b0, b1, b2 = b.tolist()
+        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
@@ -40,11 +49,15 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def matvec(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``R @ v`` over leading axes: ``(..., 3, 3), (..., 3) -> (..., 3)``."""
+    if R.ndim == 2 and v.ndim == 1:
+        return R @ v
     return np.einsum("...ij,...j->...i", R, v)
 
 
 def tmatvec(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``R.T @ v`` over leading axes."""
+    if R.ndim == 2 and v.ndim == 1:
+        return v @ R
     return np.einsum("...ji,...j->...i", R, v)
 
 
@@ -72,12 +85,54 @@ _B_COEF = [(-1) ** n / _fact(2 * n + 2) for n in range(_SERIES_TERMS)]
 _C_COEF = [(-1) ** n / _fact(2 * n + 3) for n in range(_SERIES_TERMS)]
 
 
+def _derived(coeffs: list[float], deriv: int) -> list[float]:
+    """Coefficients of the ``deriv``-th derivative of ``sum c_n s^n``, highest power first (Horner)."""
+    out = []
+    for n in range(deriv, len(coeffs)):
+        f = coeffs[n]
+        for m in range(deriv):
+            f *= n - m
+        out.append(f)
+    return out[::-1]
+
+
+_HORNER = [[_derived(c, d) for c in (_A_COEF, _B_COEF, _C_COEF)] for d in range(3)]
+
+
 def _abc(s: np.ndarray, deriv: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The Rodrigues coefficients A, B, C of ``s = angle^2`` (or their ``deriv``-th s-derivative, 0..2)."""
     s = np.asarray(s, dtype=float)
+    if s.ndim == 0:
+        return _abc_scalar(float(s), deriv)
     shape = s.shape
     A, B, C = _abc_flat(s.reshape(-1), deriv)
     return A.reshape(shape), B.reshape(shape), C.reshape(shape)
+
+
+def _abc_scalar(s: float, deriv: int) -> tuple[float, float, float]:
+    """:func:`_abc` for one angle, in plain floats (the per-frame filter's path)."""
+    if s < _SERIES_ANGLE**2:
+        out = []
+        for coef in _HORNER[deriv]:
+            acc = 0.0
+            for f in coef:
+                acc = acc * s + f
+            out.append(acc)
+        return out[0], out[1], out[2]
+    t = math.sqrt(s)
+    sn, cs = math.sin(t), math.cos(t)
+    if deriv == 0:
+        return sn / t, (1 - cs) / t**2, (t - sn) / t**3
+    a1 = cs / t - sn / t**2
+    b1 = sn / t**2 - 2 * (1 - cs) / t**3
+    c1 = (1 - cs) / t**3 - 3 * (t - sn) / t**4
+    if deriv == 1:
+        return a1 / (2 * t), b1 / (2 * t), c1 / (2 * t)
+    a2 = -sn / t - 2 * cs / t**2 + 2 * sn / t**3
+    b2 = cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4
+    c2 = sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5
+    d = 4 * t**2
+    return (a2 - a1 / t) / d, (b2 - b1 / t) / d, (c2 - c1 / t) / d
 
 
 def _abc_flat(s: np.ndarray, deriv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,6 +171,8 @@ def exp(r: np.ndarray) -> np.ndarray:
     r = np.asarray(r, dtype=float)
     A, B, _ = _abc(np.einsum("...i,...i->...", r, r))
     K = hat(r)
+    if r.ndim == 1:
+        return np.eye(3) + A * K + B * (K @ K)
     return np.eye(3) + A[..., None, None] * K + B[..., None, None] * (K @ K)
 
 
@@ -124,6 +181,8 @@ def left_jacobian(r: np.ndarray) -> np.ndarray:
     r = np.asarray(r, dtype=float)
     _, B, C = _abc(np.einsum("...i,...i->...", r, r))
     K = hat(r)
+    if r.ndim == 1:
+        return np.eye(3) + B * K + C * (K @ K)
     return np.eye(3) + B[..., None, None] * K + C[..., None, None] * (K @ K)
 
 
@@ -160,7 +219,7 @@ def left_jacobian_jet(
     Q0 = K0 @ K0
     Q1 = K1 @ K0 + K0 @ K1
     Q2 = K2 @ K0 + 2 * (K1 @ K1) + K0 @ K2
-    e = lambda x: x[..., None, None]  # noqa: E731
+    e = (lambda x: x) if np.ndim(r) == 1 else (lambda x: x[..., None, None])  # noqa: E731
     J0 = np.eye(3) + e(B0) * K0 + e(C0) * Q0
     J1 = e(B1) * K0 + e(B0) * K1 + e(C1) * Q0 + e(C0) * Q1
     J2 = (
@@ -173,6 +232,11 @@ def left_jacobian_jet(
 def quat_from_rotvec(r: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(w, x, y, z)`` of a rotation vector."""
     r = np.asarray(r, dtype=float)
+    if r.ndim == 1:
+        x, y, z = r.tolist()
+        t = math.sqrt(x * x + y * y + z * z)
+        k = 0.5 - t * t / 48 + t**4 / 3840 if t < 1e-3 else math.sin(t / 2) / t
+        return np.array([math.cos(t / 2), k * x, k * y, k * z])
     s = np.einsum("...i,...i->...", r, r)
     t = np.sqrt(s)
     # sin(t/2)/t as a series below 1e-3
@@ -183,6 +247,17 @@ def quat_from_rotvec(r: np.ndarray) -> np.ndarray:
 def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
     """Rotation vector (angle in [0, pi]) of a quaternion of either sign; it need not be normalised."""
     q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = q.tolist()
+        if w < 0:
+            w, x, y, z = -w, -x, -y, -z
+        n = math.sqrt(x * x + y * y + z * z)
+        if n > 1e-9:
+            f = 2 * math.atan2(n, w) / n
+        else:
+            ww = w if w > 0 else 1.0
+            f = 2 / ww * (1 - n * n / (3 * ww * ww))
+        return np.array([f * x, f * y, f * z])
     q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
     w = q[..., 0]
     v = q[..., 1:]
@@ -196,6 +271,11 @@ def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a ⊗ b``."""
+    if a.ndim == 1 and b.ndim == 1:
+        aw, ax, ay, az = a.tolist()
+        bw, bx, by, bz = b.tolist()
+        return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                         aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
     aw, ax, ay, az = (a[..., i] for i in range(4))
     bw, bx, by, bz = (b[..., i] for i in range(4))
     return np.stack(
@@ -216,6 +296,11 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a quaternion (normalised first)."""
     q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = (q / math.sqrt(float(q @ q))).tolist()
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = (q[..., i] for i in range(4))
     return np.stack(
@@ -231,6 +316,8 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """Quaternion with ``w >= 0`` of a rotation matrix (Shepperd's method, stable for every angle)."""
     R = np.asarray(R, dtype=float)
+    if R.ndim == 2:
+        return _quat_from_matrix_one(R.tolist())
     tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
     cand = np.stack([tr, R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]], -1)
     k = np.argmax(cand, -1)
@@ -257,6 +344,28 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
         q[m] = out
     q *= np.where(q[..., :1] < 0, -1.0, 1.0)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _quat_from_matrix_one(m: list[list[float]]) -> np.ndarray:
+    tr = m[0][0] + m[1][1] + m[2][2]
+    cand = [tr, m[0][0], m[1][1], m[2][2]]
+    k = cand.index(max(cand))
+    q = [0.0, 0.0, 0.0, 0.0]
+    if k == 0:
+        s = 2 * math.sqrt(1 + tr)
+        q = [s / 4, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s]
+    else:
+        i = k - 1
+        j, l = (i + 1) % 3, (i + 2) % 3
+        s = 2 * math.sqrt(1 + m[i][i] - m[j][j] - m[l][l])
+        q[0] = (m[l][j] - m[j][l]) / s
+        q[1 + i] = s / 4
+        q[1 + j] = (m[j][i] + m[i][j]) / s
+        q[1 + l] = (m[l][i] + m[i][l]) / s
+    if q[0] < 0:
+        q = [-x for x in q]
+    nrm = math.sqrt(sum(x * x for x in q))
+    return np.array(q) / nrm
 
 
 def log(R: np.ndarray) -> np.ndarray:
