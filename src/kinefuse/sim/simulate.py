@@ -42,7 +42,7 @@ class SimOptions:
     slide: float = 0.0
     """m: each sensor with a position slides this far over the trial, ``(1 - cos(π t / T)) / 2`` in time"""
     sta: float = 0.0
-    """m/rad: soft-tissue artefact, displacement per radian of the segment's own joint coordinates"""
+    """m/rad: soft-tissue artefact, displacement per radian of the segment's own rotational coordinates"""
     dropout: float = 0.0
     """probability that a sensor's reading is missing in a frame"""
     gaps: int = 0
@@ -72,7 +72,8 @@ class SimOptions:
 @dataclass(frozen=True, eq=False)
 class Simulation:
     model: Model  # the model the simulation was asked for (priors)
-    true_model: Model  # the same with prior means replaced by the true calibration at t = 0
+    true_model: Model  # the same with prior means replaced by the true calibration: placements at t = 0
+    # before soft-tissue artefact (truth.csv has the time-varying placements, artefact included)
     time: np.ndarray  # (T,)
     q: np.ndarray  # (T, n)
     qd: np.ndarray
@@ -130,9 +131,10 @@ def simulate(model: Model, options: SimOptions = SimOptions()) -> Simulation:
                 u = rng.normal(size=3)
                 u *= options.slide / np.linalg.norm(u)
                 p[:, i : i + 3] += u * ((1 - np.cos(np.pi * t / duration)) / 2)[:, None]
-            if options.sta > 0 and s.segment >= 0 and body.segments[s.segment].joint.ncoords:
-                sl = body.coord_slice(s.segment)
-                motion = q[:, sl] - q[:, sl].mean(0)
+            rot_coords = [j for j in range(body.coord_slice(s.segment).start, body.coord_slice(s.segment).stop)
+                          if not body.coord_translational[j]] if s.segment >= 0 else []
+            if options.sta > 0 and rot_coords:
+                motion = q[:, rot_coords] - q[:, rot_coords].mean(0)
                 B = rng.normal(size=(3, motion.shape[1])) / np.sqrt(3 * motion.shape[1])
                 p[:, i : i + 3] += options.sta * motion @ B.T
         params[s.name] = p
