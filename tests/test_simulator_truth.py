@@ -733,13 +733,21 @@ def test_arm7_time_varying_placement(tmp, option, value):
     out = simulate("arm7", tmp / f"arm7{option}", 10, 100, 1, option, value)
     sim = load_sim(out, builtin("arm7"))
     moved = 0
+    # by default the sensors whose position is estimated slide (and all of them take soft-tissue artefact);
+    # arm7's trunk sensor defines the trunk frame (position_std 0)
+    estimated = [t for t in sim.true.sensors if np.any(np.asarray(t.get("position_std", 0.0)) > 0)]
+    assert len(estimated) == 3
     for t in sim.true.sensors:
+        if f"{t['name']}.position.x" not in sim.truth:
+            assert t not in estimated and option == "--slide", t["name"]
+            continue
         pos = np.column_stack([sim.truth[f"{t['name']}.position.{c}"] for c in "xyz"])
         if np.ptp(pos, axis=0).max() > 0:
             moved += 1
         if option == "--slide":  # slides `value` metres over the trial
             assert abs(np.linalg.norm(pos[-1] - pos[0]) - value) < 1e-6 * value, t["name"]
-    assert moved == len(sim.true.sensors), "every sensor placement should vary over time"
+    expected = len(estimated) if option == "--slide" else len(sim.true.sensors)
+    assert moved == expected, "the sliding sensors' placements should vary over time"
     check_readings(sim)
     # with soft-tissue artefact the placement at t = 0 is displaced from the (mean) placement in model_true.toml
     check_calibration(sim, t0_consistent=option == "--slide")

@@ -34,6 +34,8 @@ def simulate(
     seed: int = typer.Option(0, help="random seed; the output is deterministic for a seed"),
     out: Path = typer.Option(Path("sim"), help="output folder"),
     slide: float = typer.Option(0.0, help="sensor sliding: distance each placement drifts over the trial (m)"),
+    slide_sensors: Optional[str] = typer.Option(
+        None, help="comma-separated sensors that slide (default: every sensor whose position is estimated)"),
     sta: float = typer.Option(0.0, help="soft-tissue artefact: displacement per radian of joint motion (m/rad)"),
     dropout: float = typer.Option(0.0, help="probability that a reading is missing in a frame"),
     gaps: int = typer.Option(0, help="number of longer gaps (one sensor missing for --gap-duration)"),
@@ -48,8 +50,9 @@ def simulate(
 
     try:
         m = load_model(model)
-        opts = SimOptions(duration, rate, seed, miscalibrate, slide, sta, dropout, gaps, gap_duration, swaps,
-                          swap_duration)
+        sliding = tuple(x.strip() for x in slide_sensors.split(",") if x.strip()) if slide_sensors else None
+        opts = SimOptions(duration, rate, seed, miscalibrate, slide, sliding, sta, dropout, gaps, gap_duration,
+                          swaps, swap_duration)
         sim = run(m, opts)
         written = write_simulation(sim, out)
     except SpecError as e:
@@ -66,19 +69,83 @@ def simulate(
 def demo(
     out: Path = typer.Option(Path("kinefuse-demo"), help="output folder"),
     seed: int = typer.Option(1, help="random seed"),
+    duration: float = typer.Option(60.0, help="trial length (s)"),
 ) -> None:
-    """The paper's 7-DOF arm experiment on built-in data (until the estimator lands: simulation only)."""
-    from .sensors import load_model
-    from .sim.simulate import SimOptions, simulate as run, write_simulation
+    """The paper's 7-DOF arm experiment end to end on built-in simulated data; prints a summary."""
+    from rich.console import Console
+    from rich.table import Table
 
-    m = load_model("arm7")
-    sim = run(m, SimOptions(duration=60.0, rate=100.0, seed=seed, slide=0.03))
-    written = write_simulation(sim, out)
-    typer.echo("kinefuse demo: the estimator has not landed yet; this demo only simulates the paper's arm.")
-    typer.echo(f"simulated arm7: {len(sim.time)} frames, {len(m.sensors)} pose sensors, sliding 3 cm")
-    rms = np.sqrt(np.nanmean((sim.true_model.sensor("hand_pose").mean[:3] - m.sensor("hand_pose").mean[:3]) ** 2))
-    typer.echo(f"hand sensor placement error of the prior: {rms * 1000:.1f} mm RMS per axis")
-    typer.echo(f"wrote {', '.join(str(p) for p in written)}")
+    from .demo import run_demo
+
+    console = Console()
+    console.print(f"kinefuse demo: the paper's 7-DOF arm, {duration:g} s at 100 Hz, placements and segment "
+                  "sizes about 3 cm off, the forearm sensor sliding 3 cm")
+    with _progress() as bar:
+        rep = run_demo(out, seed=seed, duration=duration, progress=bar)
+    table = Table(title="estimation errors (filter)")
+    for col in ("quantity", "first 10 s | start", "after | end", "error/std"):
+        table.add_column(col, justify="right" if col != "quantity" else "left")
+    for row in rep.rows:
+        table.add_row(*row)
+    console.print(table)
+    s = rep.result.summary
+    console.print(f"{s['frames']} frames at {s['frames_per_second']:.0f} frames/s; "
+                  f"{s['iterations_per_frame']:.2f} LM iterations per frame")
+    for w in s["warnings"]:
+        console.print(f"note: {w}")
+    console.print("wrote " + ", ".join(str(p) for p in rep.files))
+
+
+class _progress:
+    """A rich progress bar on stderr, as a ``progress(done, total)`` callback."""
+
+    def __enter__(self):
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self._p = Progress(TextColumn("estimating"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
+                           TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+        self._p.__enter__()
+        self._task = None
+        return self
+
+    def __call__(self, done: int, total: int) -> None:
+        if self._task is None:
+            self._task = self._p.add_task("estimate", total=total)
+        if done % 50 == 0 or done == total:
+            self._p.update(self._task, completed=done)
+
+    def __exit__(self, *exc):
+        self._p.__exit__(*exc)
+
+
+@app.command()
+def estimate(
+    model: str = typer.Argument(..., help="a TOML model spec or a built-in name (arm7, fullbody)"),
+    recordings: list[Path] = typer.Argument(..., help="one or more CSV recordings, fused on one timeline"),
+    out: Path = typer.Option(Path("kinefuse-out"), help="output folder"),
+    method: str = typer.Option("filter", help="filter | smoother"),
+    config: Optional[Path] = typer.Option(None, help="a TOML file with an [estimation] table"),
+    calibration: Optional[str] = typer.Option(None, help="all | sensors | off (default: the options' value, all)"),
+) -> None:
+    """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""
+    from .api import estimate as run
+
+    try:
+        if method not in ("filter", "smoother"):
+            raise SpecError(f"--method: must be filter or smoother, got {method!r}")
+        with _progress() as bar:
+            res = run(model, *recordings, method=method, config=config, calibration=calibration, progress=bar)
+        written = res.write(out)
+    except SpecError as e:
+        _fail(str(e))
+    except OSError as e:
+        _fail(f"{getattr(e, 'filename', None) or out}: {e.strerror or e}")
+    for w in res.summary["warnings"]:
+        typer.echo(f"kinefuse: warning: {w}", err=True)
+    s = res.summary
+    typer.echo(f"estimated {s['frames']} frames at {s['frames_per_second']:.0f} frames/s -> "
+               + ", ".join(str(p) for p in written))
 
 
 def main() -> None:
@@ -88,5 +155,3 @@ def main() -> None:
         typer.echo(f"kinefuse: error: {e}", err=True)
         sys.exit(2)
 
-
-import numpy as np  # noqa: E402  (used by demo)

@@ -102,8 +102,8 @@ def forward(
         if columns and seg.joint.ncoords:
             H = np.swapaxes(RP @ Sk, -1, -2)  # (..., nc, 3)
             Hd_rel = np.swapaxes(RP @ Sdk, -1, -2)
-            wl_ = wl[..., None, :]
-            dwl_ = dwl[..., None, :]
+            wl_ = wl[..., None, :] if batch else wl
+            dwl_ = dwl[..., None, :] if batch else dwl
             Hd = rot.cross(wl_, H) + Hd_rel
             Hdd = (
                 rot.cross(dwl_, H) + rot.cross(wl_, rot.cross(wl_, H))

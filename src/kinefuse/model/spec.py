@@ -76,15 +76,43 @@ def load_spec(source: str | Path) -> ModelSpec:
     return parse_spec(read_toml(path, "model file"), source=str(path))
 
 
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_\-]+")
+_FIELD_PATH = re.compile(r"[A-Za-z0-9_\-]+(\[\d+\])*(\.[A-Za-z0-9_\-]+(\[\d+\])*)*")
+
+
+def key_text(key: Any) -> str:
+    """A key the user wrote, as it appears in a message: verbatim when it is a plain identifier, else its
+    ``repr`` (so a quoted TOML key with a newline, a dot or a space stays on one line and unambiguous)."""
+    return key if isinstance(key, str) and _PLAIN_KEY.fullmatch(key) else repr(key)
+
+
+def _one_line(text: str) -> str:
+    """Escape what would break a one-line message (newlines, other control characters)."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class _Where:
     """Builds the one-line location prefix of an error."""
 
     def __init__(self, source: str, path: str):
         self.source, self.path = source, path
 
-    def err(self, key: str | None, msg: str) -> SpecError:
+    def err(self, key: str | None, msg: str, *, raw: bool = False) -> SpecError:
+        """A :class:`SpecError` ``"<source>: <path>.<key>: <msg>"``, always one line.
+
+        ``key`` is a field path built by the code (``"offset"``, ``"coords[0]"``), rendered verbatim when it is
+        one; pass ``raw=True`` for a key taken from the user's file (an unknown field), which is rendered with
+        :func:`key_text`. Anything else that is not a plain path is rendered with ``repr``.
+        """
+        if key is not None:
+            if raw:
+                key = key_text(key)
+            elif not (isinstance(key, str) and _FIELD_PATH.fullmatch(key)):
+                key = repr(key)
         loc = self.path if key is None else (f"{self.path}.{key}" if self.path else key)
-        return SpecError(f"{self.source}: {loc}: {msg}")
+        return SpecError(f"{_one_line(str(self.source))}: {_one_line(loc)}: {_one_line(msg)}")
 
 
 def check_name(w: _Where, key: str, value: Any) -> str:
@@ -154,10 +182,11 @@ def _joint(w: _Where, t: dict) -> Joint:
         default = DEFAULT_COORDS[jtype]
     if jtype == "hinge":
         a = vector(w, t, "axis", 3, default=[0.0, 1.0, 0.0])
-        norm = float(np.linalg.norm(a))
-        if norm < 1e-9:
+        scale = float(np.max(np.abs(a)))
+        if scale == 0.0:
             raise w.err("axis", "must be a nonzero vector")
-        axis = tuple(float(x) for x in a / norm)
+        a = a / scale  # largest component +-1: the norm neither overflows (1e200) nor underflows (1e-200)
+        axis = tuple(float(x) for x in a / np.linalg.norm(a))
     elif "axis" in t:
         raise w.err("axis", f"only hinge joints have an axis (this is a {jtype} joint)")
     if "coords" in t:
@@ -174,19 +203,33 @@ def _joint(w: _Where, t: dict) -> Joint:
     return Joint(jtype, coords, sequence, axis)
 
 
+def _real(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _range(w: _Where, t: dict, n: int) -> np.ndarray:
+    """``range``: one ``[low, high]`` pair of finite numbers with ``low < high`` per coordinate."""
+    r = t["range"]
+    ok = isinstance(r, list) and len(r) == n and all(
+        isinstance(p, list) and len(p) == 2 and _real(p[0]) and _real(p[1]) and p[0] < p[1] for p in r)
+    if not ok:
+        raise w.err("range", f"must list {n} [low, high] pairs of finite numbers with low < high, got {r!r}")
+    return np.asarray(r, dtype=float)
+
+
 def parse_spec(data: dict[str, Any], source: str = "<spec>") -> ModelSpec:
     """Validate a spec already read from TOML and build the body."""
     top = _Where(source, "")
     for key in data:
         if key not in _TOP_KEYS:
-            raise top.err(key, f"unknown table (expected {', '.join(sorted(_TOP_KEYS))})")
+            raise top.err(key, f"unknown table (expected {', '.join(sorted(_TOP_KEYS))})", raw=True)
     model = data.get("model", {})
     if not isinstance(model, dict):
         raise top.err("model", "must be a table")
     wm = _Where(source, "model")
     for key in model:
         if key not in _MODEL_KEYS:
-            raise wm.err(key, f"unknown field (expected {', '.join(sorted(_MODEL_KEYS))})")
+            raise wm.err(key, f"unknown field (expected {', '.join(sorted(_MODEL_KEYS))})", raw=True)
     default_name = re.sub(r"[^A-Za-z0-9_\-]", "_", Path(source).stem).strip("_") or "model"
     name = check_name(wm, "name", model.get("name", default_name))
     gravity = vector(wm, model, "gravity", 3, default=[0.0, 0.0, -9.81])
@@ -197,7 +240,8 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> ModelSpec:
         raise top.err("segments", "at least one [[segments]] table is required")
     segments: list[Segment] = []
     index: dict[str, int] = {}
-    all_names = {t.get("name") for t in tables if isinstance(t, dict)}
+    # only string names can be parents; anything else is rejected below by check_name / the parent check
+    all_names = {t["name"] for t in tables if isinstance(t, dict) and isinstance(t.get("name"), str)}
     for i, t in enumerate(tables):
         label = f"segments[{i}]"
         if isinstance(t, dict) and isinstance(t.get("name"), str):
@@ -207,13 +251,15 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> ModelSpec:
             raise w.err(None, "must be a table")
         for key in t:
             if key not in _SEGMENT_KEYS:
-                raise w.err(key, f"unknown field (expected one of {', '.join(sorted(_SEGMENT_KEYS))})")
+                raise w.err(key, f"unknown field (expected one of {', '.join(sorted(_SEGMENT_KEYS))})", raw=True)
         sname = check_name(w, "name", t.get("name"))
         if sname == "world":
             raise w.err("name", "'world' is reserved for the parent of a root segment")
         if sname in index:
             raise w.err("name", f"duplicate segment name {sname!r}")
         parent = t.get("parent", "world")
+        if not isinstance(parent, str):
+            raise w.err("parent", f"must be the name of an earlier segment or 'world', got {parent!r}")
         if parent == "world":
             pidx = -1
         elif parent in index:
@@ -226,15 +272,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> ModelSpec:
             raise w.err("parent", f"unknown parent {parent!r}")
         joint = _joint(w, t)
         n = joint.ncoords
-        rng = None
-        if "range" in t:
-            r = t["range"]
-            ok = isinstance(r, list) and len(r) == n and all(
-                isinstance(p, list) and len(p) == 2 and all(isinstance(x, (int, float)) for x in p)
-                and p[0] < p[1] for p in r)
-            if not ok:
-                raise w.err("range", f"must list {n} [low, high] pairs with low < high, got {r!r}")
-            rng = np.asarray(r, dtype=float)
+        rng = _range(w, t, n) if "range" in t else None
         segments.append(
             Segment(
                 name=sname,

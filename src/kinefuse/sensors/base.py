@@ -135,7 +135,8 @@ def check_fields(cls: type[Sensor], table: dict, w: _Where, segment_required: bo
     allowed = COMMON_FIELDS | cls.spec_fields
     for key in table:
         if key not in allowed:
-            raise w.err(key, f"unknown field for a {cls.kind} sensor (expected one of {', '.join(sorted(allowed))})")
+            raise w.err(key, f"unknown field for a {cls.kind} sensor (expected one of {', '.join(sorted(allowed))})",
+                        raw=True)
     if not segment_required and "segment" in table:
         raise w.err("segment", f"a {cls.kind} sensor is not attached to a segment")
 

@@ -40,7 +40,11 @@ class SimOptions:
     miscalibrate: bool = True
     """draw the true offsets and sensor parameters from their priors (else: the prior means)"""
     slide: float = 0.0
-    """m: each sensor with a position slides this far over the trial, ``(1 - cos(π t / T)) / 2`` in time"""
+    """m: each sliding sensor's placement moves this far over the trial, ``(1 - cos(π t / T)) / 2`` in time,
+    in a random direction"""
+    slide_sensors: tuple[str, ...] | None = None
+    """which sensors slide (default: every sensor whose position is estimated, i.e. has a nonzero
+    position_std; a sensor whose placement is known exactly would take its segment with it)"""
     sta: float = 0.0
     """m/rad: soft-tissue artefact, displacement per radian of the segment's own rotational coordinates"""
     dropout: float = 0.0
@@ -121,13 +125,20 @@ def simulate(model: Model, options: SimOptions = SimOptions()) -> Simulation:
         offsets = offsets + rng.normal(size=offsets.shape) * body.offset_stds
     params: dict[str, np.ndarray] = {}
     params0: dict[str, np.ndarray] = {}
+    names = {s.name for s in model.sensors}
+    if options.slide_sensors is not None:
+        unknown = [n for n in options.slide_sensors if n not in names]
+        if unknown:
+            raise SpecError(f"{model.source}: --slide-sensors: no sensor named {', '.join(unknown)}")
     for s in model.sensors:
         p0 = s.mean + (rng.normal(size=s.mean.shape) * s.std if options.miscalibrate else 0.0)
         params0[s.name] = p0
         p = np.repeat(p0[None], T, 0)
         if "position.x" in s.param_names:
             i = s.param_names.index("position.x")
-            if options.slide > 0:
+            slides = (s.name in options.slide_sensors if options.slide_sensors is not None
+                      else bool(np.any(s.std[i : i + 3] > 0)))
+            if options.slide > 0 and slides:
                 u = rng.normal(size=3)
                 u *= options.slide / np.linalg.norm(u)
                 p[:, i : i + 3] += u * ((1 - np.cos(np.pi * t / duration)) / 2)[:, None]

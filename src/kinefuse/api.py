@@ -1,0 +1,194 @@
+"""The Python API: ``kinefuse.estimate(model, recording, ...) -> Result``.
+
+parse -> io -> bind channels to sensors -> estimation -> Result (an xarray Dataset, a summary, and the
+files of FORMATS.md via :meth:`Result.write`). No math here beyond summarising.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+
+from .analysis.angles import euler_with_std
+from .estimation.filter import FilterOutput, run_filter
+from .estimation.options import EstimationOptions, parse_options
+from .io.bind import bind, read_recordings
+from .io.recording import Recording
+from .io.results import write_netcdf, write_states_csv, write_summary
+from .model.spec import SpecError, read_toml
+from .sensors.registry import Model, load_model
+
+Method = Literal["filter", "smoother"]
+
+
+def _unit(name: str, model: Model) -> str:
+    body = model.body
+    base, _, deriv = name.rpartition(".") if name.endswith((".vel", ".acc")) else (name, "", "")
+    if base in body.coord_names:
+        lin = bool(body.coord_translational[body.coord_index(base)])
+        u = "m" if lin else "rad"
+        return {"": u, "vel": f"{u}/s", "acc": f"{u}/s^2"}[deriv]
+    sensor, _, param = name.partition(".")
+    if ".offset." in name or param.startswith("position"):
+        return "m"
+    if param.startswith(("rotation", "heading")):
+        return "rad"
+    if param == "gain":
+        return "1"
+    if param.startswith("bias"):
+        kind = model.sensor(sensor).kind
+        return {"gyro": "rad/s", "accel": "m/s^2", "goniometer": "rad"}.get(kind, "1")
+    return "1"
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    """An estimation's output: per-frame values and stds of every quantity, and the run's summary."""
+
+    model: Model
+    output: FilterOutput
+    method: str
+    trial: str = "trial"
+
+    @property
+    def time(self) -> np.ndarray:
+        return self.output.time
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.output.names
+
+    def value(self, name: str) -> np.ndarray:
+        return self.output.mean[:, self.names.index(name)]
+
+    def std(self, name: str) -> np.ndarray:
+        return self.output.std[:, self.names.index(name)]
+
+    @cached_property
+    def dataset(self):
+        """``xarray.Dataset`` with ``value`` and ``std`` over dims ``(time, quantity)``, units as attributes."""
+        import xarray as xr
+
+        units = [_unit(n, self.model) for n in self.names]
+        ds = xr.Dataset(
+            {"value": (("time", "quantity"), self.output.mean), "std": (("time", "quantity"), self.output.std)},
+            coords={"time": ("time", self.time, {"units": "s"}), "quantity": list(self.names),
+                    "units": ("quantity", units)},
+            attrs={"model": self.model.body.name, "method": self.method, "software": "kinefuse"},
+        )
+        ds["value"].attrs["description"] = "posterior mean"
+        ds["std"].attrs["description"] = "posterior standard deviation"
+        return ds
+
+    @cached_property
+    def summary(self) -> dict:
+        o = self.output
+        sensors = self.model.sensors
+        # a pose's position residuals (m) under its name, its rotation residuals (rad) under '<name>.rotation'
+        rms = {key: (float(np.sqrt(o.residual_sq[key] / cnt)) if cnt else None)
+               for key, cnt in o.residual_count.items()}
+        markers = [s.name for s in sensors if s.kind == "marker"]
+        summary = {
+            "frames": int(len(o.time)),
+            "frames_per_second": float(len(o.time) / o.seconds) if o.seconds > 0 else None,
+            "method": self.method,
+            "residual_rms": rms,
+        }
+        if markers:
+            sq = sum(o.residual_sq[m] for m in markers)
+            n = sum(o.residual_count[m] for m in markers)
+            summary["marker_rms"] = float(np.sqrt(sq / n)) if n else None
+        used = o.dof > 0
+        nis_per = o.nis[used] / o.dof[used]
+        summary["consistency"] = {
+            "mean_nis_per_component": float(nis_per.mean()) if used.any() else None,
+            "normalised_innovation_ms": {
+                key: (o.innovation_sq[key] / cnt if cnt else None) for key, cnt in o.residual_count.items()},
+            "note": "normalised innovation squared at the prediction, per reading component: about 1 when the "
+                    "noise and process models fit the data",
+        }
+        n3 = 3 * self.model.body.ncoords
+        summary["parameters"] = {
+            name: {"value": float(o.mean[-1, n3 + i]), "std": float(o.std[-1, n3 + i]),
+                   "prior": float(o.layout.params.mean[i]), "prior_std": float(o.layout.params.std[i]),
+                   "unit": _unit(name, self.model)}
+            for i, name in enumerate(o.layout.params.names)
+        }
+        summary["unobservable"] = list(o.layout.warnings)
+        summary["started_frame"] = int(o.started_frame)
+        summary["iterations_per_frame"] = float(o.iterations.mean()) if len(o.iterations) else 0.0
+        summary["status"] = {s: o.status.count(s) for s in sorted(set(o.status))}
+        summary["events"] = list(o.events)
+        summary["warnings"] = list(o.warnings)
+        return summary
+
+    def anatomical_angles(self, segment: str, sequence: str) -> tuple[np.ndarray, np.ndarray]:
+        """Euler angles ``(T, 3)`` (intrinsic ``sequence``) of a ball joint and their stds (delta method)."""
+        if segment not in self.output.ball_cov:
+            raise KeyError(f"{segment!r} is not a ball or free joint")
+        seg = self.model.body.segments[self.model.body.segment_index(segment)]
+        names = [f"{segment}.{c}" for c in seg.joint.coords[-3:]]
+        r = np.stack([self.value(n) for n in names], 1)
+        e, sd, _ = euler_with_std(r, self.output.ball_cov[segment], sequence)
+        return e, sd
+
+    def write(self, out: str | Path) -> list[Path]:
+        """Write ``states.csv``, ``results.nc`` and ``summary.json`` into ``out``."""
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_states_csv(out / "states.csv", self.time, self.names, self.output.mean, self.output.std)
+        write_netcdf(out / "results.nc", self.dataset)
+        write_summary(out / "summary.json", self.summary)
+        return [out / "states.csv", out / "results.nc", out / "summary.json"]
+
+
+def load_options(model: Model, config: str | Path | None = None, calibration: str | None = None,
+                 **overrides) -> EstimationOptions:
+    """The model's ``[estimation]`` table, then a ``--config`` file's, then explicit overrides."""
+    opts = parse_options(model.estimation, model.source)
+    if config is not None:
+        data = read_toml(config, "config file")
+        table = data.get("estimation", data)
+        if not isinstance(table, dict):
+            raise SpecError(f"{config}: estimation: must be a table")
+        opts = parse_options(table, str(config), opts)
+    if calibration is not None:
+        if calibration not in ("all", "sensors", "off"):
+            raise SpecError(f"--calibration: must be all, sensors or off, got {calibration!r}")
+        opts = replace(opts, calibration=calibration)
+    return replace(opts, **overrides) if overrides else opts
+
+
+def estimate(model: Model | str | Path, *recordings: Recording | str | Path, method: Method = "filter",
+             options: EstimationOptions | None = None, config: str | Path | None = None,
+             calibration: str | None = None, progress: Callable[[int, int], None] | None = None) -> Result:
+    """Estimate the movement (and calibration) in ``recordings`` with ``model``.
+
+    ``model``: a :class:`Model`, a TOML path or a built-in name; ``recordings``: Recording objects or CSV
+    paths, fused on one timeline. Raises :class:`SpecError` for bad input.
+    """
+    if not isinstance(model, Model):
+        model = load_model(model)
+    if method != "filter":
+        raise SpecError(f"--method {method}: only the filter is available in this version")
+    if options is None:
+        options = load_options(model, config, calibration)
+    elif calibration is not None:
+        options = replace(options, calibration=calibration)
+    recs = [r for r in recordings if isinstance(r, Recording)]
+    paths = [r for r in recordings if not isinstance(r, Recording)]
+    if paths:
+        recs.append(read_recordings(paths))
+    if not recs:
+        raise SpecError("no recording given")
+    from .io.recording import merge
+
+    rec = recs[0] if len(recs) == 1 else merge(recs)
+    readings = bind(model, rec)
+    out = run_filter(model.body, model.sensors, rec.time, readings, options, progress)
+    trial = Path(rec.source.split(" + ")[0]).stem or "trial"
+    return Result(model, out, method, trial)

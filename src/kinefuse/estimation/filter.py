@@ -1,0 +1,273 @@
+"""The filter: predict (eqs. 6-8), MAP update by Levenberg-Marquardt (eq. 13), posterior (eq. 14), per frame.
+
+``run_filter(body, sensors, time, readings, options)`` is a function of immutable inputs; the carry
+(``X``, ``P``) is explicit in the loop. Readings are one ``(T, dim)`` array per sensor with NaN where missing:
+shapes stay fixed, a reading with any non-finite component is masked out of that frame.
+
+Start-up: the parameters are held at their prior (no information, no drift) until the first frame whose
+readings determine every coordinate; the unobservable parameter combinations (:mod:`.observability`) are
+never updated. Divergence (the normalised innovation far outside its distribution for
+``divergence_frames`` frames in a row, or a covariance that is no longer positive definite) re-initialises
+the kinematic states from the data, and is reported.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from ..model.body import Body
+from ..model.kinematics import forward
+from ..sensors.base import FrameState, Sensor
+from .layout import StateLayout, build_params
+from .observability import unobservable_basis
+from .options import EstimationOptions
+from .process import beta_drift_rate, jerk_variances, predict, predict_rows
+from .update import Status, map_update
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True, eq=False)
+class FilterOutput:
+    """Per-frame estimates of every reported quantity, with the diagnostics of the run."""
+
+    time: np.ndarray  # (T,)
+    names: tuple[str, ...]  # kinematic states then parameters, named as in states.csv
+    mean: np.ndarray  # (T, Q)
+    std: np.ndarray  # (T, Q)
+    layout: StateLayout
+    iterations: np.ndarray  # (T,) LM iterations per frame
+    status: tuple[str, ...]  # (T,) Status name per frame
+    nis: np.ndarray  # (T,) normalised innovation squared at the prediction
+    dof: np.ndarray  # (T,) number of residual components in the frame
+    residual_sq: dict[str, float]  # sensor -> sum of squared residuals at the estimate (reading units;
+    # a pose's rotation residuals under '<sensor>.rotation')
+    residual_count: dict[str, int]  # sensor -> number of residual components
+    innovation_sq: dict[str, float]  # sensor -> sum of r̃² / S_ii (normalised innovations)
+    started_frame: int
+    seconds: float  # the estimator loop only
+    ball_cov: dict[str, np.ndarray]  # segment -> (T, 3, 3) covariance of its exp-map coordinates
+    warnings: tuple[str, ...] = ()
+    events: tuple[dict, ...] = field(default_factory=tuple)
+
+
+def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions) -> StateLayout:
+    params = build_params(body, sensors, options.calibration, options.offset_drift, options.sensor_drift)
+    N, G, desc = unobservable_basis(body, sensors, params)
+    return StateLayout(body, sensors, params, N, G, tuple(desc))
+
+
+def initial_state(layout: StateLayout, options: EstimationOptions) -> tuple[np.ndarray, np.ndarray]:
+    body, n = layout.body, layout.n
+    X = np.zeros(layout.size)
+    X[:n] = body.initial
+    var = np.concatenate([
+        np.maximum(body.initial_std, 1e-6) ** 2,
+        np.full(n, options.initial_rate_std**2),
+        np.full(n, options.initial_acc_std**2),
+        np.ones(layout.nparams),
+    ])
+    return X, np.diag(var)
+
+
+class _Frame:
+    """The readings of one frame bound to the state: ``measure(X) -> (r_w, H_w)``."""
+
+    def __init__(self, layout: StateLayout, present: list[tuple[int, np.ndarray]], use_params: bool):
+        self.layout, self.present, self.use_params = layout, present, use_params
+        self.rows: list[tuple[int, slice]] = []
+        start = 0
+        for i, _ in present:
+            d = layout.sensors[i].tangent_dim
+            self.rows.append((i, slice(start, start + d)))
+            start += d
+        self.m = start
+        self._alpha: dict[bytes, np.ndarray] = {}
+
+    def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
+        """Whitened ``∂r/∂α`` (m x g) at a point ``measure`` was evaluated at: the unobservable combinations."""
+        return self._alpha[X.tobytes()]
+
+    def measure(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        L = self.layout
+        body, n = L.body, L.n
+        q, qd, qdd, beta = L.split(X)
+        p = L.parameters(beta)
+        offsets = L.offsets(p)
+        sp = L.sensor_params(p)
+        kin = forward(body, q, qd, qdd, offsets, columns=True)
+        state = FrameState(q, qd, qdd, offsets)
+        r = np.empty(self.m)
+        H = np.zeros((self.m, L.size))
+        m_o = len(L.params.offset_flat)
+        own_of = {i: (own, pidx) for i, own, pidx in L.params.sensor_slices}
+        T = L.T
+        Ta = L.params.std[:, None] * L.G
+        Ha = np.zeros((self.m, L.G.shape[1]))
+        for (i, z), (_, rows) in zip(self.present, self.rows):
+            s = L.sensors[i]
+            r[rows] = s.residual(z, s.predict(body, kin, sp[i])) / s.noise
+            J = s.jacobian(body, state, kin, sp[i], z)
+            h = H[rows]
+            for b, blk in enumerate(("q", "qd", "qdd")):
+                Jb = J.get(blk)
+                if Jb is not None:
+                    h[:, b * n : (b + 1) * n] = Jb
+            if self.use_params and L.nparams:
+                hp = np.zeros((s.tangent_dim, len(L.params.names)))
+                if J.offset is not None and m_o:
+                    hp[:, :m_o] = J.offset[:, L.params.offset_flat]
+                if i in own_of and J.params is not None:
+                    own, pidx = own_of[i]
+                    hp[:, pidx] = J.params[:, own]
+                h[:, L.beta] = hp @ T
+                Ha[rows] = (hp @ Ta) / s.noise[:, None]
+            H[rows] = h / s.noise[:, None]
+        if len(self._alpha) > 8:
+            self._alpha.clear()
+        self._alpha[X.tobytes()] = Ha
+        return r, H
+
+
+def residual_groups(sensor: Sensor) -> list[tuple[str, slice]]:
+    """Residual components reported together: a pose's position (m) and rotation (rad) apart."""
+    if sensor.kind == "pose":
+        return [(sensor.name, slice(0, 3)), (f"{sensor.name}.rotation", slice(3, 6))]
+    return [(sensor.name, slice(0, sensor.tangent_dim))]
+
+
+def determines_coordinates(layout: StateLayout, frame: _Frame, X: np.ndarray) -> bool:
+    """Whether the frame's readings alone fix every coordinate (full column rank of ``∂r/∂θ``)."""
+    if frame.m < layout.n:
+        return False
+    _, H = frame.measure(X)
+    sv = np.linalg.svd(H[:, : layout.n], compute_uv=False)
+    return bool(sv.size and sv.min() > 1e-6 * sv.max())
+
+
+def run_filter(
+    body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, readings: list[np.ndarray],
+    options: EstimationOptions = EstimationOptions(), progress: Progress | None = None,
+    layout: StateLayout | None = None,
+) -> FilterOutput:
+    time = np.asarray(time, dtype=float)
+    T = len(time)
+    if len(readings) != len(sensors):
+        raise ValueError("one readings array per sensor")
+    present_mask = [np.all(np.isfinite(z), axis=1) for z in readings]
+    with threadpool_limits(1):
+        t_start = _time.perf_counter()
+        layout = layout or build_layout(body, sensors, options)
+        warnings = list(layout.warnings)
+        events: list[dict] = []
+        n, names_kin = layout.n, layout.kinematic_names()
+        names = tuple(names_kin) + layout.params.names
+        Q = len(names)
+        mean = np.empty((T, Q))
+        std = np.empty((T, Q))
+        iterations = np.zeros(T, int)
+        status: list[str] = []
+        nis = np.zeros(T)
+        dof = np.zeros(T, int)
+        groups = [residual_groups(s) for s in sensors]
+        res_sq = {key: 0.0 for g in groups for key, _ in g}
+        res_n = {key: 0 for g in groups for key, _ in g}
+        inn_sq = {key: 0.0 for g in groups for key, _ in g}
+        balls = {seg.name: np.arange(body.coord_slice(k).stop - 3, body.coord_slice(k).stop)
+                 for k, seg in enumerate(body.segments) if seg.joint.type in ("ball", "free")}
+        ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
+        jerk_var = jerk_variances(layout, options.jerk_std)
+        beta_rate = beta_drift_rate(layout)
+        X0, P0 = initial_state(layout, options)
+        X, P = X0, P0
+        started = layout.nparams == 0
+        started_frame = 0 if started else -1
+        bad_run = 0
+        reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
+        Tm = layout.T
+        sG = layout.params.std[:, None] * layout.G
+        # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))
+        # moved; the reported covariance adds D Dᵀ, so the error bars include what the data cannot tell.
+        D = np.zeros((layout.size, layout.G.shape[1]))
+        for k in range(T):
+            if k > 0:
+                dt = time[k] - time[k - 1]
+                X, P = predict(layout, X, P, dt, jerk_var, beta_rate if started else None)
+                D = predict_rows(layout, D, dt)
+            present = [(i, readings[i][k]) for i in range(len(sensors)) if present_mask[i][k]]
+            frame = _Frame(layout, present, started)
+            if not started and present and determines_coordinates(layout, frame, X):
+                started, started_frame = True, k
+                frame = _Frame(layout, present, True)
+            iters = max(options.max_iterations, 50) if reinit else options.max_iterations
+            try:
+                res = map_update(X, P, frame.measure, iters, options.step_tolerance)
+                ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
+            except np.linalg.LinAlgError:
+                res, ok = None, False
+            if res is not None and frame.m:
+                reinit = False
+                per = res.nis / frame.m
+                bad_run = bad_run + 1 if per > options.divergence_nis else 0
+            if not ok or bad_run >= options.divergence_frames:
+                why = ("the covariance is no longer positive definite" if not ok else
+                       f"the readings were far outside their predicted distribution for {bad_run} frames")
+                msg = f"divergence at frame {k} (t = {time[k]:.3f} s): {why}; re-initialised the coordinates from the data"
+                warnings.append(msg)
+                events.append({"frame": k, "time": float(time[k]), "event": "divergence", "reason": why})
+                X, P = _reinitialise(layout, X, P, X0, P0)
+                D[: 3 * n] = 0.0
+                res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance)
+                bad_run, reinit = 0, False
+            X, P = res.X, res.P
+            if D.shape[1] and frame.m and frame.use_params:
+                H = res.H
+                D = D - (P @ H.T) @ (H @ D + frame.alpha_jacobian(X))
+            iterations[k] = res.iterations
+            status.append(res.status.name)
+            nis[k], dof[k] = res.nis, frame.m
+            if frame.m:
+                r_post = res.r
+                for (i, rows) in frame.rows:
+                    s = sensors[i]
+                    for key, part in groups[i]:
+                        sub = np.arange(rows.start, rows.stop)[part]
+                        res_sq[key] += float(np.sum((r_post[sub] * s.noise[part]) ** 2))
+                        res_n[key] += len(sub)
+                        inn_sq[key] += float(np.sum(res.innovation[sub] ** 2 / res.S_diag[sub]))
+            # reported quantities: kinematic states, then p = p̄ + diag(σ) (N β + G·0)
+            mean[k, : 3 * n] = X[: 3 * n]
+            std[k, : 3 * n] = np.sqrt(np.diag(P)[: 3 * n] + np.sum(D[: 3 * n] ** 2, 1))
+            if len(layout.params.names):
+                beta = X[layout.beta]
+                Pb = P[layout.beta, layout.beta]
+                mean[k, 3 * n :] = layout.parameters(beta)
+                E = Tm @ D[layout.beta] + sG
+                var_p = np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1)
+                std[k, 3 * n :] = np.sqrt(var_p)
+            for name, idx in balls.items():
+                Di = D[idx]
+                ball_cov[name][k] = P[np.ix_(idx, idx)] + Di @ Di.T
+            if progress is not None:
+                progress(k + 1, T)
+        seconds = _time.perf_counter() - t_start
+    if started_frame < 0 and layout.nparams:
+        warnings.append("no frame's readings determined every coordinate: the parameters were never estimated")
+    return FilterOutput(time, names, mean, std, layout, iterations, tuple(status), nis, dof, res_sq, res_n,
+                        inn_sq, started_frame, seconds, ball_cov, tuple(warnings), tuple(events))
+
+
+def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):
+    """Kinematic states back to the first-frame prior; parameters keep their estimate, uncorrelated."""
+    k = 3 * layout.n
+    Xn = X.copy()
+    Xn[:k] = X0[:k]
+    Pn = np.zeros_like(P)
+    Pn[:k, :k] = P0[:k, :k]
+    Pn[k:, k:] = P[k:, k:]
+    return Xn, Pn

@@ -1,0 +1,123 @@
+"""The state layout: names <-> indices of the state vector ``X = [θ, θ', θ'', β]``.
+
+``θ`` are the body's ``n`` coordinates, ``θ'`` and ``θ''`` their rates. The parameters ``p`` (estimated joint
+offset components and sensor parameters: those with a nonzero prior std, subject to ``calibration``) are
+not stored directly: in prior-whitened coordinates ``w = diag(σ_p)⁻¹ (p − p̄)`` they are split into an
+observable part ``β`` (the state) and the unobservable combinations ``α`` (held at the prior, ``α = 0``):
+``p = p̄ + diag(σ_p) (N β + G α)`` with ``[N G]`` orthonormal (see :mod:`.observability`). Without
+unobservable combinations ``N = I`` and ``β`` is the whitened parameter vector.
+
+Names follow FORMATS.md ``states.csv``: ``<segment>.<coord>``, ``.vel``, ``.acc``, ``<segment>.offset.x``,
+``<sensor>.position.x``, ``<sensor>.gain``, ...
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model.body import Body
+from ..sensors.base import Sensor
+
+
+@dataclass(frozen=True, eq=False)
+class ParamIndex:
+    """Where the estimated parameters come from."""
+
+    names: tuple[str, ...]  # qualified names, e.g. 'forearm.offset.z', 'hand_pose.position.x'
+    mean: np.ndarray  # (m_p,) prior means
+    std: np.ndarray  # (m_p,) prior stds (> 0)
+    drift: np.ndarray  # (m_p,) random-walk std per sqrt(s)
+    offset_flat: np.ndarray  # (m_o,) index into the flattened (S*3) offsets of each estimated offset
+    sensor_slices: tuple[tuple[int, np.ndarray, np.ndarray], ...]  # (sensor idx, own param idx, p idx)
+
+
+@dataclass(frozen=True, eq=False)
+class StateLayout:
+    body: Body
+    sensors: tuple[Sensor, ...]
+    params: ParamIndex
+    N: np.ndarray  # (m_p, r) observable basis, whitened coordinates
+    G: np.ndarray  # (m_p, g) unobservable basis
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def n(self) -> int:
+        return self.body.ncoords
+
+    @property
+    def nparams(self) -> int:
+        return self.N.shape[1]
+
+    @property
+    def size(self) -> int:
+        return 3 * self.n + self.nparams
+
+    @property
+    def beta(self) -> slice:
+        return slice(3 * self.n, self.size)
+
+    @property
+    def T(self) -> np.ndarray:
+        """``∂p/∂β = diag(σ_p) N`` (``m_p × r``)."""
+        return self.params.std[:, None] * self.N
+
+    def kinematic_names(self) -> list[str]:
+        c = list(self.body.coord_names)
+        return c + [f"{x}.vel" for x in c] + [f"{x}.acc" for x in c]
+
+    def split(self, X: np.ndarray):
+        """``(q, qd, qdd, β)`` views of a state vector (or of the rows of ``(T, N)`` arrays)."""
+        n = self.n
+        return X[..., :n], X[..., n : 2 * n], X[..., 2 * n : 3 * n], X[..., 3 * n :]
+
+    def parameters(self, beta: np.ndarray) -> np.ndarray:
+        """The parameter vector ``p`` of ``β`` (unobservable part at the prior)."""
+        return self.params.mean + self.T @ beta if self.nparams else self.params.mean.copy()
+
+    def offsets(self, p: np.ndarray) -> np.ndarray:
+        o = self.body.offsets.reshape(-1).copy()
+        o[self.params.offset_flat] = p[: len(self.params.offset_flat)]
+        return o.reshape(-1, 3)
+
+    def sensor_params(self, p: np.ndarray) -> list[np.ndarray]:
+        """Each sensor's full parameter vector, estimated entries from ``p``, the rest at the prior."""
+        out = [s.mean.copy() for s in self.sensors]
+        for i, own, pidx in self.params.sensor_slices:
+            out[i][own] = p[pidx]
+        return out
+
+
+def build_params(body: Body, sensors: tuple[Sensor, ...], calibration: str, offset_drift: float,
+                 sensor_drift: float) -> ParamIndex:
+    names: list[str] = []
+    mean: list[float] = []
+    std: list[float] = []
+    drift: list[float] = []
+    offset_flat: list[int] = []
+    if calibration == "all":
+        for k, seg in enumerate(body.segments):
+            for j, c in enumerate("xyz"):
+                if seg.offset_std[j] > 0:
+                    names.append(f"{seg.name}.offset.{c}")
+                    mean.append(seg.offset[j])
+                    std.append(seg.offset_std[j])
+                    drift.append(offset_drift)
+                    offset_flat.append(3 * k + j)
+    slices = []
+    if calibration in ("all", "sensors"):
+        for i, s in enumerate(sensors):
+            own = np.flatnonzero(s.std > 0)
+            if not own.size:
+                continue
+            pidx = np.arange(len(names), len(names) + own.size)
+            d = sensor_drift if s.drift is None else s.drift
+            for j in own:
+                names.append(f"{s.name}.{s.param_names[j]}")
+                mean.append(s.mean[j])
+                std.append(s.std[j])
+                drift.append(d)
+            slices.append((i, own, pidx))
+    return ParamIndex(tuple(names), np.array(mean, float), np.array(std, float), np.array(drift, float),
+                      np.array(offset_flat, int), tuple(slices))

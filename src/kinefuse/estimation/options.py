@@ -1,0 +1,72 @@
+"""Estimation options: the ``[estimation]`` table of a model file, or a separate ``--config`` file.
+
+The names of FORMATS.md (``jerk_std``, ``offset_drift``, ``sensor_drift``, ``max_iterations``) are fixed; the
+rest are kinefuse's own. Defaults are chosen for human movement sampled at 30-250 Hz.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Any, Literal
+
+from ..model.spec import SpecError, _Where, number
+
+Calibration = Literal["all", "sensors", "off"]
+
+
+@dataclass(frozen=True)
+class EstimationOptions:
+    jerk_std: float = 100.0
+    """white-jerk intensity σ_j of every coordinate (rad/s³/√Hz, m/s³/√Hz for translations): the third
+    derivative is white noise with spectral density σ_j²; a segment's ``jerk_std`` overrides it"""
+    offset_drift: float = 1e-4
+    """random walk of the joint offsets (m/√s): over ``dt`` each drifts with variance ``offset_drift² dt``"""
+    sensor_drift: float = 2e-3
+    """random walk of the sensor parameters (per unit/√s: m, rad, gain, bias, heading): sliding on the skin;
+    a sensor's ``drift`` overrides it"""
+    max_iterations: int = 10
+    """Levenberg-Marquardt iterations per frame at most"""
+    step_tolerance: float = 0.1
+    """stop iterating when the step, measured in prior standard deviations (``sqrt(δᵀ P̃⁻¹ δ)``), is below this"""
+    initial_rate_std: float = 1.0
+    """prior std of every coordinate's rate at the first frame (rad/s, m/s)"""
+    initial_acc_std: float = 10.0
+    """prior std of every coordinate's acceleration at the first frame (rad/s², m/s²)"""
+    divergence_nis: float = 25.0
+    """a frame is inconsistent when its normalised innovation squared per reading component exceeds this"""
+    divergence_frames: int = 20
+    """that many inconsistent frames in a row is a divergence: the coordinates are re-initialised from the data"""
+    calibration: Calibration = "all"
+    """which parameters are estimated: every one with a nonzero prior std (``all``), the sensors' only
+    (``sensors``), or none (``off``: all held at their prior means)"""
+
+    def __post_init__(self) -> None:
+        if self.calibration not in ("all", "sensors", "off"):
+            raise SpecError(f"estimation option calibration: must be all, sensors or off, got {self.calibration!r}")
+
+
+_INT_FIELDS = {"max_iterations", "divergence_frames"}
+
+
+def parse_options(table: dict[str, Any], source: str = "<options>", base: EstimationOptions | None = None
+                  ) -> EstimationOptions:
+    """Options from an ``[estimation]`` table; unknown names are rejected with the list of known ones."""
+    w = _Where(source, "estimation")
+    known = {f.name for f in fields(EstimationOptions)}
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in known:
+            raise w.err(key, f"unknown estimation option (known: {', '.join(sorted(known))})")
+        if key == "calibration":
+            if value not in ("all", "sensors", "off"):
+                raise w.err(key, f"must be all, sensors or off, got {value!r}")
+            values[key] = value
+        elif key in _INT_FIELDS:
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise w.err(key, f"must be a positive integer, got {value!r}")
+            values[key] = value
+        elif key in ("offset_drift", "sensor_drift"):
+            values[key] = number(w, table, key, nonneg=True)
+        else:
+            values[key] = number(w, table, key, positive=True)
+    return replace(base or EstimationOptions(), **values)

@@ -1,0 +1,77 @@
+"""The process model ``X_{t+1} = A X_t + w``, ``w ~ N(0, Q)`` (paper eqs. 1-4, 6-7).
+
+Every coordinate is a triple integrator driven by white jerk of intensity ``σ_j²`` (exact discretisation):
+
+    A_j = [[1, dt, dt²/2],        Q_j = σ_j² [[dt⁵/20, dt⁴/8, dt³/6],
+           [0,  1,    dt],                     [dt⁴/8,  dt³/3, dt²/2],
+           [0,  0,     1]]                     [dt³/6,  dt²/2, dt   ]]
+
+for ``(θ_j, θ'_j, θ''_j)``. The paper's A and Q (eqs. 3-4: acceleration noise only) are the special case that
+keeps only the ``dt`` entry. The parameters ``β`` follow random walks: ``Q_β = Nᵀ diag(d² / σ_p²) N dt`` for
+drifts ``d`` (per √s) and prior stds ``σ_p`` (see :mod:`.layout`).
+
+>>> import numpy as np
+>>> Aj, Qj = jerk_blocks(0.1, 1.0)
+>>> np.allclose(Qj[2], [1e-3 / 6, 1e-2 / 2, 0.1])
+True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .layout import StateLayout
+
+
+def jerk_blocks(dt: float, var: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``A_j`` (3x3) and ``Q_j`` (3x3, or (3, 3, n) for a vector of jerk variances)."""
+    A = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    Q = np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6], [dt**4 / 8, dt**3 / 3, dt**2 / 2], [dt**3 / 6, dt**2 / 2, dt]])
+    return A, (Q[..., None] * np.asarray(var) if np.ndim(var) else Q * var)
+
+
+def jerk_variances(layout: StateLayout, jerk_std: float) -> np.ndarray:
+    """Per-coordinate jerk variance: the segment's ``jerk_std`` if set, else the option."""
+    body = layout.body
+    out = np.full(body.ncoords, jerk_std**2)
+    for k, seg in enumerate(body.segments):
+        if seg.jerk_std is not None:
+            out[body.coord_slice(k)] = seg.jerk_std**2
+    return out
+
+
+def beta_drift_rate(layout: StateLayout) -> np.ndarray:
+    """``Q_β / dt`` (r x r)."""
+    if not layout.nparams:
+        return np.zeros((0, 0))
+    d = layout.params.drift / layout.params.std
+    return layout.N.T @ (d[:, None] ** 2 * layout.N)
+
+
+def predict_rows(layout: StateLayout, M: np.ndarray, dt: float) -> np.ndarray:
+    """``A M`` for a state vector or a matrix with the state on axis 0, using A's block structure."""
+    n = layout.n
+    out = M.copy()
+    out[:n] += dt * M[n : 2 * n] + (dt * dt / 2) * M[2 * n : 3 * n]
+    out[n : 2 * n] += dt * M[2 * n : 3 * n]
+    return out
+
+
+def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_var: np.ndarray,
+            beta_rate: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """``X̃ = A X``, ``P̃ = A P Aᵀ + Q`` (eqs. 6-7), using A's block structure (O(N²), not O(N³)).
+
+    ``beta_rate``: ``Q_β / dt``, or None to hold the parameters (no drift before start-up).
+    """
+    n = layout.n
+    s0, s1, s2 = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
+    Xp = predict_rows(layout, X, dt)
+    Pp = predict_rows(layout, predict_rows(layout, P, dt).T, dt).T
+    _, Qj = jerk_blocks(dt, jerk_var)
+    idx = (s0, s1, s2)
+    for a in range(3):
+        for b in range(3):
+            Pp[idx[a], idx[b]][np.diag_indices(n)] += Qj[a, b]
+    if beta_rate is not None and beta_rate.size:
+        Pp[layout.beta, layout.beta] += beta_rate * dt
+    return Xp, Pp

@@ -1,0 +1,134 @@
+"""The per-frame measurement update: MAP by Levenberg-Marquardt (paper eq. 13) and the posterior (eq. 14).
+
+Given the prediction ``X̃, P̃`` and the frame's readings ``z`` (only those present: missing readings are
+masked out before this point), minimise
+
+    E(X) = (X − X̃)ᵀ P̃⁻¹ (X − X̃) + r(X)ᵀ V⁻¹ r(X)
+
+then ``P⁻¹ = P̃⁻¹ + Hᵀ V⁻¹ H`` at the optimum. The step is taken in measurement space: with the LM damping
+on the prior term, ``((1 + λ) P̃⁻¹ + Hᵀ V⁻¹ H) δ = −P̃⁻¹ (X − X̃) + Hᵀ V⁻¹ r``, and since every iterate keeps
+``X − X̃ = P̃ y`` the step needs no inverse of ``P̃`` (whose eigenvalues span many decades) and only
+``m x m`` solves (``m`` residuals). The posterior is ``P = P̃ − B ᵀ B`` with ``B = L_S⁻¹ H P̃`` and
+``L_S L_Sᵀ = H P̃ Hᵀ + V`` (Woodbury: the same matrix as eq. 14). :func:`information_update` is the plain
+information form, kept as the reference the tests compare against.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
+
+Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+"""``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
+
+
+class Status(enum.Enum):
+    CONVERGED = "the step fell below step_tolerance prior standard deviations"
+    MAX_ITERATIONS = "max_iterations reached before the step fell below step_tolerance"
+    NO_READINGS = "no readings in this frame: the prediction is the estimate"
+    STALLED = "no step reduced the cost (damping exhausted); the best point is kept"
+
+    @property
+    def message(self) -> str:
+        return self.value
+
+
+@dataclass(frozen=True, eq=False)
+class UpdateResult:
+    X: np.ndarray
+    P: np.ndarray
+    status: Status
+    iterations: int
+    cost: float  # E at the optimum
+    nis: float  # normalised innovation squared at the prediction, r̃ᵀ S⁻¹ r̃
+    innovation: np.ndarray  # whitened residuals at the prediction
+    S_diag: np.ndarray  # diag of the whitened innovation covariance H P̃ Hᵀ + I at the prediction
+    log: list[dict] = field(default_factory=list)
+    H: np.ndarray | None = None  # whitened Jacobian at the optimum
+    r: np.ndarray | None = None  # whitened residuals at the optimum
+
+
+def map_update(
+    X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
+    step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
+) -> UpdateResult:
+    r, H = measure(X_pred)
+    if r.size == 0:
+        return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
+    x = X_pred.copy()
+    y = np.zeros_like(X_pred)
+    HP = H @ P_pred
+    S0 = HP @ H.T + np.eye(r.size)
+    c0 = cho_factor(S0, lower=True)
+    nis = float(r @ cho_solve(c0, r))
+    innovation, S_diag = r.copy(), np.diag(S0).copy()
+    cost = float(r @ r)
+    lam = lambda0
+    status = Status.MAX_ITERATIONS
+    log: list[dict] = []
+    it = 0
+    fresh = True  # HP and the factor belong to the current H
+    while it < max_iterations:
+        it += 1
+        g = -y + H.T @ r
+        a = 1.0 + lam
+        if not fresh:
+            HP = H @ P_pred
+        S = HP @ H.T / a + np.eye(r.size)
+        try:
+            cS = cho_factor(S, lower=True)
+        except np.linalg.LinAlgError:
+            status = Status.STALLED
+            break
+        HPg = HP @ g
+        t = cho_solve(cS, HPg) / a
+        dy = (g - H.T @ t) / a
+        dx = P_pred @ dy
+        x_new, y_new = x + dx, y + dy
+        r_new, H_new = measure(x_new)
+        cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
+        step = float(np.sqrt(max(dy @ dx, 0.0)))
+        if keep_log:
+            log.append({"iteration": it, "lambda": lam, "cost": cost, "candidate_cost": cost_new, "step": step})
+        if cost_new <= cost:
+            x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
+            fresh = False
+            lam = max(lam / 10, 1e-9)
+            if step < step_tolerance:
+                status = Status.CONVERGED
+                break
+        else:
+            lam *= 10
+            fresh = True
+            if lam > 1e8:
+                status = Status.STALLED
+                break
+    # posterior at the optimum (eq. 14 in Woodbury form)
+    HP = H @ P_pred
+    S = HP @ H.T + np.eye(r.size)
+    L = np.linalg.cholesky(S)
+    B = solve_triangular(L, HP, lower=True)
+    P = P_pred - B.T @ B
+    P = (P + P.T) / 2
+    return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r)
+
+
+def information_update(X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, iterations: int = 50,
+                       tol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
+    """Reference: Gauss-Newton on ``E`` in the plain information form, then ``P = (P̃⁻¹ + HᵀH)⁻¹``."""
+    Pinv = np.linalg.inv(P_pred)
+    x = X_pred.copy()
+    for _ in range(iterations):
+        r, H = measure(x)
+        A = Pinv + H.T @ H
+        g = -Pinv @ (x - X_pred) + H.T @ r
+        dx = np.linalg.solve(A, g)
+        x = x + dx
+        if np.linalg.norm(dx) < tol:
+            break
+    r, H = measure(x)
+    return x, np.linalg.inv(Pinv + H.T @ H)
