@@ -179,3 +179,30 @@ def test_vectorised_prediction_equals_single_frames():
         for t, st in enumerate(states):
             single = sensor.predict(BODY, st.kinematics(BODY, columns=False), P[t])
             np.testing.assert_allclose(batch[t], single, rtol=0, atol=1e-12, err_msg=sensor.name)
+
+
+def test_evaluate_many_equals_one_sensor_at_a_time():
+    """The vectorised group evaluation (markers) and the default loop give each sensor's own residual and
+    Jacobian blocks, stacked."""
+    state = state_for("random", 7)
+    kin = state.kinematics(BODY)
+    rng = np.random.default_rng(7)
+    by_type = {}
+    for s in MODEL.sensors:
+        by_type.setdefault(type(s), []).append(s)
+    for cls, group in by_type.items():
+        params = [_params(s, 7) for s in group]
+        zs = [s.add_noise(s.predict(BODY, kin, p), rng.normal(0, 0.1, s.tangent_dim)) for s, p in zip(group, params)]
+        r, blocks, own = cls.evaluate_many(group, BODY, state, kin, params, zs)
+        start = 0
+        for s, p, z, Jp in zip(group, params, zs, own):
+            rows = slice(start, start + s.tangent_dim)
+            start += s.tangent_dim
+            np.testing.assert_allclose(r[rows], s.residual(z, s.predict(BODY, kin, p)), atol=1e-12)
+            J = s.jacobian(BODY, state, kin, p, z)
+            for b in ("q", "qd", "qdd", "offset"):
+                if J.get(b) is not None:
+                    np.testing.assert_allclose(blocks[b][rows], J.get(b), atol=1e-12, err_msg=f"{s.name} {b}")
+                elif blocks[b] is not None:
+                    assert np.all(blocks[b][rows] == 0)
+            np.testing.assert_allclose(Jp, J.params, atol=1e-12)

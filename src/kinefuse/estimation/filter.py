@@ -26,6 +26,7 @@ from ..sensors.base import FrameState, Sensor
 from .layout import StateLayout, build_params
 from .observability import unobservable_basis
 from .options import EstimationOptions
+from .reparam import reparameterise, rotation_blocks
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
 from .update import Status, map_update
 
@@ -88,6 +89,13 @@ class _Frame:
             start += d
         self.m = start
         self._alpha: dict[bytes, np.ndarray] = {}
+        self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
+        self.own_of = {i: (own, pidx) for i, own, pidx in layout.params.sensor_slices}
+        self.Ta = layout.params.std[:, None] * layout.G
+        groups: dict[type, list] = {}
+        for (i, z), (_, sl) in zip(present, self.rows):
+            groups.setdefault(type(layout.sensors[i]), []).append((i, z, sl))
+        self.groups = list(groups.items())
 
     def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
         """Whitened ``∂r/∂α`` (m x g) at a point ``measure`` was evaluated at: the unobservable combinations."""
@@ -104,32 +112,33 @@ class _Frame:
         state = FrameState(q, qd, qdd, offsets)
         r = np.empty(self.m)
         H = np.zeros((self.m, L.size))
+        Hp = np.zeros((self.m, len(L.params.names)))
         m_o = len(L.params.offset_flat)
-        own_of = {i: (own, pidx) for i, own, pidx in L.params.sensor_slices}
-        T = L.T
-        Ta = L.params.std[:, None] * L.G
-        Ha = np.zeros((self.m, L.G.shape[1]))
-        for (i, z), (_, rows) in zip(self.present, self.rows):
-            s = L.sensors[i]
-            r[rows] = s.residual(z, s.predict(body, kin, sp[i])) / s.noise
-            J = s.jacobian(body, state, kin, sp[i], z)
-            h = H[rows]
+        for cls, members in self.groups:
+            idx = [i for i, _, _ in members]
+            rows = np.concatenate([np.arange(sl.start, sl.stop) for _, _, sl in members])
+            rg, blocks, own = cls.evaluate_many([L.sensors[i] for i in idx], body, state, kin, [sp[i] for i in idx],
+                                                [z for _, z, _ in members])
+            r[rows] = rg
             for b, blk in enumerate(("q", "qd", "qdd")):
-                Jb = J.get(blk)
-                if Jb is not None:
-                    h[:, b * n : (b + 1) * n] = Jb
+                if blocks[blk] is not None:
+                    H[rows, b * n : (b + 1) * n] = blocks[blk]
             if self.use_params and L.nparams:
-                hp = np.zeros((s.tangent_dim, len(L.params.names)))
-                if J.offset is not None and m_o:
-                    hp[:, :m_o] = J.offset[:, L.params.offset_flat]
-                if i in own_of and J.params is not None:
-                    own, pidx = own_of[i]
-                    hp[:, pidx] = J.params[:, own]
-                h[:, L.beta] = hp @ T
-                Ha[rows] = (hp @ Ta) / s.noise[:, None]
-            H[rows] = h / s.noise[:, None]
-        if len(self._alpha) > 8:
-            self._alpha.clear()
+                if blocks["offset"] is not None and m_o:
+                    Hp[rows, :m_o] = blocks["offset"][:, L.params.offset_flat]
+                for (i, _, sl), Jp in zip(members, own):
+                    if i in self.own_of and Jp is not None:
+                        o, pidx = self.own_of[i]
+                        Hp[sl, pidx] = Jp[:, o]
+        r /= self.noise
+        H /= self.noise[:, None]
+        Ha = np.zeros((self.m, L.G.shape[1]))
+        if self.use_params and L.nparams:
+            Hp /= self.noise[:, None]
+            H[:, L.beta] = Hp @ L.T
+            Ha = Hp @ self.Ta
+        if len(self._alpha) >= 256:  # a frame's LM makes at most max_iterations + 1 evaluations
+            self._alpha.pop(next(iter(self._alpha)))
         self._alpha[X.tobytes()] = Ha
         return r, H
 
@@ -181,6 +190,7 @@ def run_filter(
         balls = {seg.name: np.arange(body.coord_slice(k).stop - 3, body.coord_slice(k).stop)
                  for k, seg in enumerate(body.segments) if seg.joint.type in ("ball", "free")}
         ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
+        rblocks = rotation_blocks(layout)
         jerk_var = jerk_variances(layout, options.jerk_std)
         beta_rate = beta_drift_rate(layout)
         X0, P0 = initial_state(layout, options)
@@ -228,6 +238,7 @@ def run_filter(
             if D.shape[1] and frame.m and frame.use_params:
                 H = res.H
                 D = D - (P @ H.T) @ (H @ D + frame.alpha_jacobian(X))
+            X, P, D, _ = reparameterise(layout, X, P, D, rblocks)
             iterations[k] = res.iterations
             status.append(res.status.name)
             nis[k], dof[k] = res.nis, frame.m

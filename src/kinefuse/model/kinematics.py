@@ -65,6 +65,8 @@ def forward(
     qd = np.zeros_like(q) if qd is None else np.asarray(qd, dtype=float)
     qdd = np.zeros_like(q) if qdd is None else np.asarray(qdd, dtype=float)
     offsets = body.offsets if offsets is None else np.asarray(offsets, dtype=float)
+    if not batch and offsets.ndim == 2:
+        return _forward_one(body, q, qd, qdd, offsets, columns)
     S, n = body.nsegments, body.ncoords
     R = np.empty(batch + (S, 3, 3))
     p, v, a, w, dw = (np.empty(batch + (S, 3)) for _ in range(5))
@@ -116,6 +118,64 @@ def forward(
                 Udd = rot.cross(dwl_, U) + rot.cross(wl_, Ud)
                 tsl = slice(sl.start, sl.start + 3)
                 u[..., tsl, :], ud[..., tsl, :], udd[..., tsl, :] = U, Ud, Udd
+    if columns:
+        return Kinematics(R, p, v, a, w, dw, q, qd, qdd, h, hd, hdd, u, ud, udd)
+    return Kinematics(R, p, v, a, w, dw, q, qd, qdd)
+
+
+def _forward_one(body: Body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, offsets: np.ndarray,
+                 columns: bool) -> Kinematics:
+    """:func:`forward` for one frame: the same recursion with 3x3 matrix products (the filter's hot path)."""
+    S, n = body.nsegments, body.ncoords
+    R = np.empty((S, 3, 3))
+    p, v, a, w, dw = (np.empty((S, 3)) for _ in range(5))
+    if columns:
+        h, hd, hdd, u, ud, udd = (np.zeros((n, 3)) for _ in range(6))
+    Wd: list[np.ndarray] = []  # per segment: [ω]x, [α]x + [ω]x²
+    I3, Z33, z3 = np.eye(3), np.zeros((3, 3)), np.zeros(3)
+    for k, seg in enumerate(body.segments):
+        l = seg.parent
+        if l < 0:
+            Rl, pl, vl, al, wl, dwl, Wl, Al = I3, z3, z3, z3, z3, z3, Z33, Z33
+        else:
+            Rl, pl, vl, al, wl, dwl = R[l], p[l], v[l], a[l], w[l], dw[l]
+            Wl, Al = Wd[l]
+        sl = body.coord_slice(k)
+        qk, qdk, qddk = q[sl], qd[sl], qdd[sl]
+        RP = Rl @ body.frame_R[k]
+        J, Sk, Sdk, Sddk = seg.joint.jet(qk, qdk, qddk)
+        R[k] = RP @ J
+        o = offsets[k]
+        free = seg.joint.type == "free"
+        if free:
+            o = o + qk[:3]
+        d = Rl @ o
+        p[k] = pl + d
+        vk = vl + Wl @ d
+        ak = al + Al @ d
+        if free:
+            td, tdd = Rl @ qdk[:3], Rl @ qddk[:3]
+            vk = vk + td
+            ak = ak + 2 * (Wl @ td) + tdd
+        v[k], a[k] = vk, ak
+        w_rel = RP @ (Sk @ qdk)
+        wk = wl + w_rel
+        w[k] = wk
+        dwk = dwl + RP @ (Sk @ qddk + Sdk @ qdk) + Wl @ w_rel
+        dw[k] = dwk
+        Wk = rot.hat(wk)
+        Wd.append((Wk, rot.hat(dwk) + Wk @ Wk))
+        if columns and seg.joint.ncoords:
+            H = RP @ Sk  # (3, nc) world axes as columns
+            Hd_rel = RP @ Sdk
+            h[sl] = H.T
+            hd[sl] = (Wl @ H + Hd_rel).T
+            hdd[sl] = (Al @ H + 2 * (Wl @ Hd_rel) + RP @ Sddk).T
+            if free:
+                tsl = slice(sl.start, sl.start + 3)
+                u[tsl] = Rl.T
+                ud[tsl] = (Wl @ Rl).T
+                udd[tsl] = (Al @ Rl).T
     if columns:
         return Kinematics(R, p, v, a, w, dw, q, qd, qdd, h, hd, hdd, u, ud, udd)
     return Kinematics(R, p, v, a, w, dw, q, qd, qdd)

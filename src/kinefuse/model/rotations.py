@@ -174,10 +174,12 @@ def _abc_flat(s: np.ndarray, deriv: int) -> tuple[np.ndarray, np.ndarray, np.nda
 def exp(r: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector (Rodrigues): ``(..., 3) -> (..., 3, 3)``."""
     r = np.asarray(r, dtype=float)
+    if r.ndim == 1:
+        A, B, _ = _abc_scalar(float(r @ r), 0)
+        K = hat(r)
+        return np.eye(3) + A * K + B * (K @ K)
     A, B, _ = _abc(np.einsum("...i,...i->...", r, r))
     K = hat(r)
-    if r.ndim == 1:
-        return np.eye(3) + A * K + B * (K @ K)
     return np.eye(3) + A[..., None, None] * K + B[..., None, None] * (K @ K)
 
 
@@ -212,6 +214,25 @@ def left_jacobian_jet(
     r: np.ndarray, rd: np.ndarray, rdd: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``Jl(r(t))`` and its first two time derivatives along ``r(t)`` with ``r' = rd``, ``r'' = rdd``."""
+    if r.ndim == 1:
+        s0 = float(r @ r)
+        s1 = 2 * float(r @ rd)
+        s2 = 2 * (float(rd @ rd) + float(r @ rdd))
+        _, B0, C0 = _abc_scalar(s0, 0)
+        _, Bs, Cs = _abc_scalar(s0, 1)
+        _, Bss, Css = _abc_scalar(s0, 2)
+        B1, C1 = Bs * s1, Cs * s1
+        B2, C2 = Bss * s1 * s1 + Bs * s2, Css * s1 * s1 + Cs * s2
+        K0, K1, K2 = hat(r), hat(rd), hat(rdd)
+        Q0 = K0 @ K0
+        K10 = K1 @ K0
+        K01 = K0 @ K1
+        Q1 = K10 + K01
+        Q2 = K2 @ K0 + 2 * (K1 @ K1) + K0 @ K2
+        J0 = np.eye(3) + B0 * K0 + C0 * Q0
+        J1 = B1 * K0 + B0 * K1 + C1 * Q0 + C0 * Q1
+        J2 = B2 * K0 + 2 * B1 * K1 + B0 * K2 + C2 * Q0 + 2 * C1 * Q1 + C0 * Q2
+        return J0, J1, J2
     s0 = np.einsum("...i,...i->...", r, r)
     s1 = 2 * np.einsum("...i,...i->...", r, rd)
     s2 = 2 * (np.einsum("...i,...i->...", rd, rd) + np.einsum("...i,...i->...", r, rdd))
@@ -381,6 +402,13 @@ def log(R: np.ndarray) -> np.ndarray:
 def elementary(axis: int, angle: np.ndarray) -> np.ndarray:
     """Rotation by ``angle`` about coordinate axis 0, 1 or 2: ``(...,) -> (..., 3, 3)``."""
     angle = np.asarray(angle, dtype=float)
+    if angle.ndim == 0:
+        c, s = math.cos(float(angle)), math.sin(float(angle))
+        if axis == 0:
+            return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+        if axis == 1:
+            return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     c, s = np.cos(angle), np.sin(angle)
     o, z = np.ones_like(c), np.zeros_like(c)
     if axis == 0:

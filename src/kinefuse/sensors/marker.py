@@ -29,6 +29,24 @@ class Marker(Sensor):
         return Jacobian(q=Jq, offset=offset_jacobian(body, kin, k), params=kin.R[k].copy())
 
     @classmethod
+    def evaluate_many(cls, sensors, body, state, kin, params, zs):
+        """All markers of a frame at once with index arrays (no Python loop over markers)."""
+        seg = np.array([s.segment for s in sensors])
+        pos = np.array(params)[:, 0:3]
+        Rk = kin.R[seg]  # (M, 3, 3)
+        x = kin.p[seg] + np.einsum("mij,mj->mi", Rk, pos)
+        r = (np.array(zs) - x).reshape(-1)
+        c = kin.p[body.coord_segment]  # (n, 3)
+        J = np.cross(kin.h[None, :, :], x[:, None, :] - c[None, :, :]) + kin.u[None, :, :]  # (M, n, 3)
+        J *= body.chain_coords[seg][:, :, None]
+        Hq = np.swapaxes(J, 1, 2).reshape(-1, body.ncoords)
+        S = body.nsegments
+        parents = np.array([sg.parent for sg in body.segments])
+        Rpar = np.where((parents >= 0)[:, None, None], kin.R[np.maximum(parents, 0)], np.eye(3))  # (S, 3, 3)
+        Ho = body.chain_segments[seg][:, None, :, None] * np.swapaxes(Rpar, 0, 1)[None]  # (M, 3, S, 3)
+        return r, {"q": Hq, "qd": None, "qdd": None, "offset": Ho.reshape(-1, 3 * S)}, list(Rk)
+
+    @classmethod
     def from_spec(cls, table, body, w):
         check_fields(cls, table, w)
         mean, std = param_block(table, w, "position", 3, None)
