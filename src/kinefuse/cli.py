@@ -103,20 +103,27 @@ class _progress:
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+        console = Console(stderr=True)
+        self._p = None
+        if not console.is_terminal:  # no bar (and no stray newline) when stderr is a file or a pipe
+            return self
         self._p = Progress(TextColumn("estimating"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
-                           TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+                           TimeRemainingColumn(), console=console, transient=True)
         self._p.__enter__()
         self._task = None
         return self
 
     def __call__(self, done: int, total: int) -> None:
+        if self._p is None:
+            return
         if self._task is None:
             self._task = self._p.add_task("estimate", total=total)
         if done % 50 == 0 or done == total:
             self._p.update(self._task, completed=done)
 
     def __exit__(self, *exc):
-        self._p.__exit__(*exc)
+        if self._p is not None:
+            self._p.__exit__(*exc)
 
 
 @app.command()

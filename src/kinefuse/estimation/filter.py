@@ -60,6 +60,11 @@ class FilterOutput:
 def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions) -> StateLayout:
     params = build_params(body, sensors, options.calibration, options.offset_drift, options.sensor_drift)
     N, G, desc = unobservable_basis(body, sensors, params)
+    if not options.hold_unobservable:
+        m = len(params.names)
+        desc = [d.replace("; it is held at its prior", "; it is estimated all the same (hold_unobservable = false)")
+                for d in desc]
+        N, G = np.eye(m), np.zeros((m, 0))
     return StateLayout(body, sensors, params, N, G, tuple(desc))
 
 
@@ -198,6 +203,8 @@ def run_filter(
         started = layout.nparams == 0
         started_frame = 0 if started else -1
         bad_run = 0
+        recovered, misfit = True, False  # consistent since the last re-initialisation; model misfit reported
+        last_reinit = -(10**9)
         reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
         Tm = layout.T
         sG = layout.params.std[:, None] * layout.G
@@ -224,7 +231,22 @@ def run_filter(
                 reinit = False
                 per = res.nis / frame.m
                 bad_run = bad_run + 1 if per > options.divergence_nis else 0
-            if not ok or bad_run >= options.divergence_frames:
+                if not bad_run:
+                    recovered = True
+            diverged = not ok or bad_run >= options.divergence_frames
+            if diverged and ok and not recovered and k - last_reinit < 5 * options.divergence_frames:
+                # inconsistent again right after a re-initialisation: the model does not fit these readings;
+                # re-initialising again would not help, so say so once and go on
+                if not misfit:
+                    misfit = True
+                    msg = (f"from frame {k} (t = {time[k]:.3f} s) the readings stay far outside their predicted "
+                           "distribution even after re-initialising: the model (noise, calibration, sensor "
+                           "placement) does not fit the data")
+                    warnings.append(msg)
+                    events.append({"frame": k, "time": float(time[k]), "event": "misfit"})
+                bad_run = 0
+                diverged = False
+            if diverged:
                 why = ("the covariance is no longer positive definite" if not ok else
                        f"the readings were far outside their predicted distribution for {bad_run} frames")
                 msg = f"divergence at frame {k} (t = {time[k]:.3f} s): {why}; re-initialised the coordinates from the data"
@@ -233,7 +255,7 @@ def run_filter(
                 X, P = _reinitialise(layout, X, P, X0, P0)
                 D[: 3 * n] = 0.0
                 res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance)
-                bad_run, reinit = 0, False
+                bad_run, reinit, recovered, last_reinit = 0, False, False, k
             X, P = res.X, res.P
             if D.shape[1] and frame.m and frame.use_params:
                 H = res.H

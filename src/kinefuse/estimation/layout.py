@@ -5,7 +5,7 @@ offset components and sensor parameters: those with a nonzero prior std, subject
 not stored directly: in prior-whitened coordinates ``w = diag(σ_p)⁻¹ (p − p̄)`` they are split into an
 observable part ``β`` (the state) and the unobservable combinations ``α`` (held at the prior, ``α = 0``):
 ``p = p̄ + diag(σ_p) (N β + G α)`` with ``[N G]`` orthonormal (see :mod:`.observability`). Without
-unobservable combinations ``N = I`` and ``β`` is the whitened parameter vector.
+unobservable combinations ``N`` is a rotation and ``β`` the whitened parameters in that basis.
 
 Names follow FORMATS.md ``states.csv``: ``<segment>.<coord>``, ``.vel``, ``.acc``, ``<segment>.offset.x``,
 ``<sensor>.position.x``, ``<sensor>.gain``, ...

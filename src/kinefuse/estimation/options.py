@@ -36,6 +36,10 @@ class EstimationOptions:
     """a frame is inconsistent when its normalised innovation squared per reading component exceeds this"""
     divergence_frames: int = 20
     """that many inconsistent frames in a row is a divergence: the coordinates are re-initialised from the data"""
+    hold_unobservable: bool = True
+    """hold the parameter combinations no data can determine at their prior (see
+    ``kinefuse.estimation.observability``); False estimates them like the rest, as a literal transcription of
+    the paper would (kept for comparison: the filter then drifts and grows overconfident along them)"""
     calibration: Calibration = "all"
     """which parameters are estimated: every one with a nonzero prior std (``all``), the sensors' only
     (``sensors``), or none (``off``: all held at their prior means)"""
@@ -57,7 +61,11 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
     for key, value in table.items():
         if key not in known:
             raise w.err(key, f"unknown estimation option (known: {', '.join(sorted(known))})")
-        if key == "calibration":
+        if key == "hold_unobservable":
+            if not isinstance(value, bool):
+                raise w.err(key, f"must be true or false, got {value!r}")
+            values[key] = value
+        elif key == "calibration":
             if value not in ("all", "sensors", "off"):
                 raise w.err(key, f"must be all, sensors or off, got {value!r}")
             values[key] = value

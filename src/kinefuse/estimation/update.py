@@ -22,6 +22,9 @@ from typing import Callable
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
+COST_ROUNDING = 1e-13
+"""a step is accepted when ``E_new <= E + COST_ROUNDING * max(E, 1)`` (E's own rounding)"""
+
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
 
@@ -92,9 +95,13 @@ def map_update(
         r_new, H_new = measure(x_new)
         cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
         step = float(np.sqrt(max(dy @ dx, 0.0)))
+        # accept a step whose cost change is within the rounding of E itself: near the optimum the true
+        # decrease falls below it and a strict test would reject every step (and stall short of it)
+        accept = cost_new <= cost + COST_ROUNDING * max(cost, 1.0)
         if keep_log:
-            log.append({"iteration": it, "lambda": lam, "cost": cost, "candidate_cost": cost_new, "step": step})
-        if cost_new <= cost:
+            log.append({"iteration": it, "lambda": lam, "cost": cost, "candidate_cost": cost_new, "step": step,
+                        "accepted": accept})
+        if accept:
             x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
             fresh = False
             lam = max(lam / 10, 1e-9)

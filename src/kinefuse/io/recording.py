@@ -73,11 +73,11 @@ class Recording:
             raise SpecError(f"{src}: duplicate column name {dup!r}")
         if not np.all(np.isfinite(time)):
             i = int(np.flatnonzero(~np.isfinite(time))[0])
-            raise SpecError(f"{src}: row {i}: time is not finite ({time[i]!r})")
+            raise SpecError(f"{src}: row {i}: time is not finite ({float(time[i])!r})")
         bad = np.flatnonzero(np.diff(time) <= 0)
         if bad.size:
             i = int(bad[0]) + 1
-            raise SpecError(f"{src}: row {i}: time {time[i]!r} does not increase (previous {time[i - 1]!r})")
+            raise SpecError(f"{src}: row {i}: time {float(time[i])!r} does not increase (previous {float(time[i - 1])!r})")
         object.__setattr__(self, "time", _ro(time))
         object.__setattr__(self, "values", _ro(values))
         object.__setattr__(self, "columns", columns)
@@ -287,7 +287,7 @@ def read_csv(path: str | Path) -> Recording:
     if bad.size:
         i = int(bad[0]) + 1
         raise SpecError(
-            f"{path}: line {lines[i]}, column 1 ('time'): time {time[i]!r} is not after {time[i - 1]!r} "
+            f"{path}: line {lines[i]}, column 1 ('time'): time {float(time[i])!r} is not after {float(time[i - 1])!r} "
             f"(line {lines[i - 1]}); times must increase strictly"
         )
     values = data[:, 1:]
@@ -376,7 +376,7 @@ def merge(recordings: Iterable[Recording], tolerance: float = MERGE_TOLERANCE) -
         if rows.size > 1 and np.any(np.diff(rows) == 0):
             i = int(np.flatnonzero(np.diff(rows) == 0)[0])
             raise SpecError(
-                f"{r.source}: rows {i} and {i + 1} (times {r.time[i]!r}, {r.time[i + 1]!r}) are closer than the "
+                f"{r.source}: rows {i} and {i + 1} (times {float(r.time[i])!r}, {float(r.time[i + 1])!r}) are closer than the "
                 f"merge tolerance {tolerance} s"
             )
         values[rows, col : col + len(r.columns)] = r.values

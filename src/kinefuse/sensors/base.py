@@ -120,6 +120,31 @@ class Sensor:
         """Finite-difference Jacobian (the default for user-defined sensor types without an analytic one)."""
         return numerical_jacobian(self, body, state, params, z)
 
+    @classmethod
+    def evaluate_many(
+        cls, sensors: list["Sensor"], body: Body, state: FrameState, kin: Kinematics, params: list[np.ndarray],
+        zs: list[np.ndarray],
+    ) -> tuple[np.ndarray, dict[str, np.ndarray | None], list[np.ndarray | None]]:
+        """Residuals and Jacobians of several sensors of this type in one frame, stacked in order.
+
+        Returns ``(r, blocks, own)``: ``r`` (sum of tangent dims,), ``blocks[b]`` the stacked rows of block
+        ``b`` of q, qd, qdd, offset (None if no sensor touches it), and each sensor's ``params`` block.
+        This default loops; a type may override it with a vectorised version (see :class:`Marker`).
+        """
+        rs, own = [], []
+        rows: dict[str, list] = {b: [] for b in ("q", "qd", "qdd", "offset")}
+        width = {"q": body.ncoords, "qd": body.ncoords, "qdd": body.ncoords, "offset": 3 * body.nsegments}
+        for s, p, z in zip(sensors, params, zs):
+            rs.append(s.residual(z, s.predict(body, kin, p)))
+            J = s.jacobian(body, state, kin, p, z)
+            for b in rows:
+                Jb = J.get(b)
+                rows[b].append(np.zeros((s.tangent_dim, width[b])) if Jb is None else Jb)
+            own.append(J.params)
+        blocks = {b: (np.concatenate(v) if any(sensors[i].blocks.count(b) for i in range(len(sensors))) else None)
+                  for b, v in rows.items()}
+        return np.concatenate(rs), blocks, own
+
     # -- spec -----------------------------------------------------------------------------------------
     @classmethod
     def from_spec(cls, table: dict[str, Any], body: Body, w: _Where) -> "Sensor":
