@@ -205,18 +205,16 @@ def test_segment_error(tmp_path, changes, field, fragment):
     expect_error(path, field, *([fragment] if fragment else []))
 
 
-# Known loader bugs (reported): what the contract asks for; each xfail is strict, so remove it once fixed.
-_CRASH = pytest.mark.xfail(raises=TypeError, strict=True, reason="loader bug: unhashable value crashes with TypeError")
-_ACCEPTED = pytest.mark.xfail(raises=AssertionError, strict=True, reason="loader bug: accepted or not one line")
+# Loader bugs a reviewer reported (fixed): unhashable names and parents, non-finite or boolean ranges, keys that
+# would break the one-line message.
 LOADER_BUGS = [
-    pytest.param({1: {"parent": '["trunk"]'}}, f"{UA}.parent", marks=_CRASH, id="parent_list_TypeError"),
-    pytest.param({1: {"parent": "{ name = 'trunk' }"}}, f"{UA}.parent", marks=_CRASH, id="parent_table_TypeError"),
-    pytest.param({1: {"name": '["upperarm"]'}}, "segments[1].name", marks=_CRASH, id="name_list_TypeError"),
-    pytest.param({1: {"range": "[[-inf, inf], [-1.0, 1.0], [-1.0, 1.0]]"}}, f"{UA}.range", marks=_ACCEPTED,
-                 id="range_inf_accepted"),
-    pytest.param({1: {"range": "[[false, true], [-1.0, 1.0], [-1.0, 1.0]]"}}, f"{UA}.range", marks=_ACCEPTED,
+    pytest.param({1: {"parent": '["trunk"]'}}, f"{UA}.parent", id="parent_list_TypeError"),
+    pytest.param({1: {"parent": "{ name = 'trunk' }"}}, f"{UA}.parent", id="parent_table_TypeError"),
+    pytest.param({1: {"name": '["upperarm"]'}}, "segments[1].name", id="name_list_TypeError"),
+    pytest.param({1: {"range": "[[-inf, inf], [-1.0, 1.0], [-1.0, 1.0]]"}}, f"{UA}.range", id="range_inf_accepted"),
+    pytest.param({1: {"range": "[[false, true], [-1.0, 1.0], [-1.0, 1.0]]"}}, f"{UA}.range",
                  id="range_bool_accepted"),
-    pytest.param({1: {'"of\\nset"': "1.0"}}, None, marks=_ACCEPTED, id="key_with_newline_two_line_message"),
+    pytest.param({1: {'"of\\nset"': "1.0"}}, None, id="key_with_newline_two_line_message"),
 ]
 
 
@@ -231,6 +229,45 @@ def test_segment_error_loader_bugs(tmp_path, changes, field):
         assert field is None or f": {field}: " in msg, msg
     else:
         raise AssertionError("bad spec accepted")
+
+
+@pytest.mark.parametrize("key, shown", [('"of\\nset"', "'of\\nset'"), ('"of.set"', "'of.set'"),
+                                        ('"of set"', "'of set'"), ("ofset", "ofset")])
+@pytest.mark.parametrize("where", ["segment", "model", "top", "sensor"])
+def test_unknown_key_rendered_on_one_line(tmp_path, key, shown, where):
+    """An unknown key is shown verbatim when it is a plain identifier, else quoted (repr)."""
+    if where == "segment":
+        text, field, loader = render(_apply(BASE_SEGMENTS, {1: {key: "1.0"}})), f"{UA}.{shown}", load_spec
+    elif where == "model":
+        text, field, loader = render(model=f'name = "t"\n{key} = 1.0'), f"model.{shown}", load_spec
+    elif where == "top":
+        text, field, loader = render(head=f"{key} = 1.0"), shown, load_spec
+    else:
+        text, field, loader = render(sensors=_apply(BASE_SENSORS, {1: {key: "1.0"}})), f"sensors[1] ('m1').{shown}", \
+            load_model
+    expect_error(write(tmp_path, text), field, "unknown", loader=loader)
+
+
+@pytest.mark.parametrize("axis, expected", [
+    ("[1e200, 1e200, 0.0]", (2 ** -0.5, 2 ** -0.5, 0.0)),
+    ("[1e300, 0.0, -1e300]", (2 ** -0.5, 0.0, -(2 ** -0.5))),
+    ("[0.0, 1e-200, 0.0]", (0.0, 1.0, 0.0)),
+    ("[0.0, 0.0, 5e-324]", (0.0, 0.0, 1.0)),
+    ("[3, 0, 4]", (0.6, 0.0, 0.8)),
+])
+def test_hinge_axis_extreme_magnitudes_normalised(tmp_path, axis, expected):
+    """Huge and tiny (but nonzero) hinge axes are normalised without overflow or underflow."""
+    segs = _apply(BASE_SEGMENTS, {3: {"joint": '"hinge"', "axis": axis}})
+    got = load_spec(write(tmp_path, render(segs))).body.segments[3].joint.axis
+    np.testing.assert_allclose(got, expected, rtol=1e-15, atol=1e-15)
+    assert abs(np.linalg.norm(got) - 1.0) < 1e-15
+
+
+@pytest.mark.parametrize("rng", ["[[-1e308, 1e308], [-1.0, 1.0], [-1.0, 1.0]]", "[[-1, 1], [-2, 2], [0, 3]]"])
+def test_range_finite_extremes_and_integers_accepted(tmp_path, rng):
+    segs = _apply(BASE_SEGMENTS, {1: {"range": rng}})
+    seg = load_spec(write(tmp_path, render(segs))).body.segments[1]
+    assert seg.range.shape == (3, 2) and seg.range.dtype == float
 
 
 # ------------------------------------------------------------------------- model / top-level / file errors
@@ -496,9 +533,15 @@ def test_arm7_structure():
     for seg in b.segments[1:]:
         np.testing.assert_array_equal(seg.offset_std, 0.03)
     assert [t["name"] for t in spec.sensors] == ["trunk_pose", "upperarm_pose", "forearm_pose", "hand_pose"]
+    # placement priors: about 3 cm and 3 degrees, except what no movement can reveal (arm7.toml's comments): the
+    # trunk sensor defines the trunk frame (known exactly), the upper-arm sensor's turn about the elbow's
+    # flexion axis (y) and the forearm sensor's roll about its long axis (z) are known to 0.005 rad
+    position_std = {"trunk_pose": 0.0, "upperarm_pose": 0.03, "forearm_pose": 0.03, "hand_pose": 0.03}
+    rotation_std = {"trunk_pose": 0.0, "upperarm_pose": [0.05, 0.005, 0.05], "forearm_pose": [0.05, 0.05, 0.005],
+                    "hand_pose": 0.05}
     for t, seg in zip(spec.sensors, b.segment_names):
         assert t["type"] == "pose" and t["segment"] == seg
-        assert t["position_std"] == 0.03 and t["rotation_std"] == 0.05
+        assert t["position_std"] == position_std[t["name"]] and t["rotation_std"] == rotation_std[t["name"]]
         assert t["noise"] == {"position": 0.002, "rotation": 0.01}
 
 
@@ -540,13 +583,17 @@ def test_fullbody_structure():
         assert segs[f"shank_{side}"].joint.axis == (0.0, 1.0, 0.0)
     np.testing.assert_array_equal(segs["pelvis"].offset, [0.0, 0.0, 0.95])
     np.testing.assert_array_equal(segs["pelvis"].offset_std, 0.0)
+    # joint centres known to 2 cm, except the wrist centres (between the styloid markers): 5 mm
     for s in b.segments[1:]:
-        np.testing.assert_array_equal(s.offset_std, 0.02, err_msg=s.name)
+        np.testing.assert_array_equal(s.offset_std, 0.005 if s.name.startswith("hand_") else 0.02, err_msg=s.name)
     names = [t["name"] for t in spec.sensors]
     assert 36 <= len(names) <= 44 and len(set(names)) == len(names)
     assert set(PLUG_IN_GAIT) <= set(names)
+    # markers on palpated landmarks known to 5 mm; wand and plate markers (fullbody.toml's comments) to 2 cm
+    wands = {f"{side}{m}" for side in "LR" for m in ("UPA", "FRM", "THI", "TIB")} | {"RBAK"}
     for t in spec.sensors:
-        assert t["type"] == "marker" and t["position_std"] == 0.02 and t["noise"] == 0.005, t["name"]
+        std = 0.02 if t["name"] in wands else 0.005
+        assert t["type"] == "marker" and t["position_std"] == std and t["noise"] == 0.005, t["name"]
 
 
 def test_fullbody_geometry():
