@@ -13,7 +13,6 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from .analysis.angles import euler_with_std
 from .estimation.filter import FilterOutput, run_filter
 from .estimation.options import EstimationOptions, parse_options
 from .io.bind import bind, read_recordings
@@ -123,6 +122,7 @@ class Result:
         summary["iterations_per_frame"] = float(o.iterations.mean()) if len(o.iterations) else 0.0
         summary["status"] = {s: o.status.count(s) for s in sorted(set(o.status))}
         summary["events"] = list(o.events)
+        summary["rejected"] = {k: v for k, v in o.rejected.items() if v}
         summary["warnings"] = list(o.warnings)
         return summary
 
@@ -133,6 +133,8 @@ class Result:
         seg = self.model.body.segments[self.model.body.segment_index(segment)]
         names = [f"{segment}.{c}" for c in seg.joint.coords[-3:]]
         r = np.stack([self.value(n) for n in names], 1)
+        from .analysis.angles import euler_with_std
+
         e, sd, _ = euler_with_std(r, self.output.ball_cov[segment], sequence)
         return e, sd
 

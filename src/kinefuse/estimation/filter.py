@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from scipy.stats import chi2
 from threadpoolctl import threadpool_limits
 
 from ..model.body import Body
@@ -55,6 +56,7 @@ class FilterOutput:
     ball_cov: dict[str, np.ndarray]  # segment -> (T, 3, 3) covariance of its exp-map coordinates
     warnings: tuple[str, ...] = ()
     events: tuple[dict, ...] = field(default_factory=tuple)
+    rejected: dict[str, int] = field(default_factory=dict)  # sensor -> readings rejected as outliers
 
 
 def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions) -> StateLayout:
@@ -103,8 +105,14 @@ class _Frame:
         self.groups = list(groups.items())
 
     def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
-        """Whitened ``∂r/∂α`` (m x g) at a point ``measure`` was evaluated at: the unobservable combinations."""
-        return self._alpha[X.tobytes()]
+        """Whitened ``∂r/∂α`` (m x g): the Jacobian of the unobservable combinations (cached by ``measure``)."""
+        key = X.tobytes()
+        if key not in self._alpha:
+            self.measure(X)
+        return self._alpha[key]
+
+    def without(self, drop: set[int]) -> "_Frame":
+        return _Frame(self.layout, [(i, z) for i, z in self.present if i not in drop], self.use_params)
 
     def measure(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         L = self.layout
@@ -205,6 +213,10 @@ def run_filter(
         bad_run = 0
         recovered, misfit = True, False  # consistent since the last re-initialisation; model misfit reported
         last_reinit = -(10**9)
+        all_rejected = 0  # consecutive frames with at least half of their readings rejected
+        rejected = {s.name: 0 for s in sensors}
+        gates = {d: float(chi2.ppf(1 - options.outlier_probability, d)) for d in {s.tangent_dim for s in sensors}}
+        good = (X0, P0)
         reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
         Tm = layout.T
         sG = layout.params.std[:, None] * layout.G
@@ -222,8 +234,16 @@ def run_filter(
                 started, started_frame = True, k
                 frame = _Frame(layout, present, True)
             iters = max(options.max_iterations, 50) if reinit else options.max_iterations
+            initial = None
+            if frame.m and not reinit and k > 0:
+                m_all = frame.m
+                frame, initial, dropped = _gate(frame, X, P, gates)
+                for i in dropped:
+                    rejected[sensors[i].name] += 1
+                # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
+                all_rejected = all_rejected + 1 if frame.m <= m_all / 2 else 0
             try:
-                res = map_update(X, P, frame.measure, iters, options.step_tolerance)
+                res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial)
                 ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
             except np.linalg.LinAlgError:
                 res, ok = None, False
@@ -233,7 +253,8 @@ def run_filter(
                 bad_run = bad_run + 1 if per > options.divergence_nis else 0
                 if not bad_run:
                     recovered = True
-            diverged = not ok or bad_run >= options.divergence_frames
+                    good = (res.X, res.P)  # the last consistent estimate: parameters not yet corrupted
+            diverged = not ok or bad_run >= options.divergence_frames or all_rejected >= options.divergence_frames
             if diverged and ok and not recovered and k - last_reinit < 5 * options.divergence_frames:
                 # inconsistent again right after a re-initialisation: the model does not fit these readings;
                 # re-initialising again would not help, so say so once and go on
@@ -248,14 +269,15 @@ def run_filter(
                 diverged = False
             if diverged:
                 why = ("the covariance is no longer positive definite" if not ok else
-                       f"the readings were far outside their predicted distribution for {bad_run} frames")
+                       f"most readings were rejected as outliers for {all_rejected} frames" if all_rejected
+                       else f"the readings were far outside their predicted distribution for {bad_run} frames")
                 msg = f"divergence at frame {k} (t = {time[k]:.3f} s): {why}; re-initialised the coordinates from the data"
                 warnings.append(msg)
                 events.append({"frame": k, "time": float(time[k]), "event": "divergence", "reason": why})
-                X, P = _reinitialise(layout, X, P, X0, P0)
+                X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
                 res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance)
-                bad_run, reinit, recovered, last_reinit = 0, False, False, k
+                bad_run, reinit, recovered, last_reinit, all_rejected = 0, False, False, k, 0
             X, P = res.X, res.P
             if D.shape[1] and frame.m and frame.use_params:
                 H = res.H
@@ -289,14 +311,44 @@ def run_filter(
             if progress is not None:
                 progress(k + 1, T)
         seconds = _time.perf_counter() - t_start
+    for name, count in rejected.items():
+        if count:
+            warnings.append(f"{name}: {count} reading(s) rejected as outliers (normalised innovation beyond the "
+                            f"chi-square gate at p = {options.outlier_probability:g})")
     if started_frame < 0 and layout.nparams:
         warnings.append("no frame's readings determined every coordinate: the parameters were never estimated")
     return FilterOutput(time, names, mean, std, layout, iterations, tuple(status), nis, dof, res_sq, res_n,
-                        inn_sq, started_frame, seconds, ball_cov, tuple(warnings), tuple(events))
+                        inn_sq, started_frame, seconds, ball_cov, tuple(warnings), tuple(events), rejected)
+
+
+def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float]
+          ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray], list[int]]:
+    """Drop the readings whose normalised innovation ``r̃ᵀ S⁻¹ r̃`` (their block of ``S = H P̃ Hᵀ + I`` at
+    the prediction) exceeds the gate for their dimension. Returns the frame kept, ``measure`` at the
+    prediction for it, and the sensors dropped."""
+    r, H = frame.measure(X)
+    HP = H @ P
+    dropped = []
+    for i, rows in frame.rows:
+        Hs = H[rows]
+        S = HP[rows] @ Hs.T + np.eye(rows.stop - rows.start)
+        try:
+            nis = float(r[rows] @ np.linalg.solve(S, r[rows]))
+        except np.linalg.LinAlgError:
+            continue
+        if nis > gates[rows.stop - rows.start]:
+            dropped.append(i)
+    if not dropped:
+        return frame, (r, H), []
+    kept = frame.without(set(dropped))
+    keep = np.concatenate([np.arange(rows.start, rows.stop) for i, rows in frame.rows if i not in dropped] + [[]])
+    keep = keep.astype(int)
+    return kept, (r[keep], H[keep]), dropped
 
 
 def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):
-    """Kinematic states back to the first-frame prior; parameters keep their estimate, uncorrelated."""
+    """Kinematic states back to the first-frame prior; parameters as in ``X, P`` (the last frame before the
+    inconsistent readings began, so that they did not absorb them), uncorrelated with the kinematics."""
     k = 3 * layout.n
     Xn = X.copy()
     Xn[:k] = X0[:k]

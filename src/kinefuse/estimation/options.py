@@ -21,7 +21,7 @@ class EstimationOptions:
     derivative is white noise with spectral density σ_j²; a segment's ``jerk_std`` overrides it"""
     offset_drift: float = 1e-4
     """random walk of the joint offsets (m/√s): over ``dt`` each drifts with variance ``offset_drift² dt``"""
-    sensor_drift: float = 2e-3
+    sensor_drift: float = 1e-3
     """random walk of the sensor parameters (per unit/√s: m, rad, gain, bias, heading): sliding on the skin;
     a sensor's ``drift`` overrides it"""
     max_iterations: int = 10
@@ -32,6 +32,10 @@ class EstimationOptions:
     """prior std of every coordinate's rate at the first frame (rad/s, m/s)"""
     initial_acc_std: float = 10.0
     """prior std of every coordinate's acceleration at the first frame (rad/s², m/s²)"""
+    outlier_probability: float = 1e-6
+    """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
+    squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
+    its number of components; every rejection is counted in summary.json"""
     divergence_nis: float = 25.0
     """a frame is inconsistent when its normalised innovation squared per reading component exceeds this"""
     divergence_frames: int = 20

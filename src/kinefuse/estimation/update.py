@@ -58,8 +58,10 @@ class UpdateResult:
 def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
+    initial: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> UpdateResult:
-    r, H = measure(X_pred)
+    """``initial``: ``measure(X_pred)`` if the caller has it already."""
+    r, H = measure(X_pred) if initial is None else initial
     if r.size == 0:
         return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
     x = X_pred.copy()

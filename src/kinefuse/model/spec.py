@@ -69,6 +69,8 @@ def load_spec(source: str | Path) -> ModelSpec:
         path = builtin_path(source)
         return parse_spec(read_toml(path, "model"), source=f"{source} (built-in)")
     path = Path(source)
+    if path.suffix.lower() == ".osim":
+        raise SpecError(f"{path}: OpenSim models are not supported in this version (use a TOML model)")
     if not path.exists() and not path.suffix:
         raise SpecError(
             f"{source}: no such model file, and not a built-in model ({', '.join(BUILTIN_MODELS)})"
