@@ -52,7 +52,7 @@ class FilterOutput:
     residual_count: dict[str, int]  # sensor -> number of residual components
     innovation_sq: dict[str, float]  # sensor -> sum of r̃² / S_ii (normalised innovations)
     started_frame: int
-    seconds: float  # the estimator loop only
+    seconds: float  # the estimator loop only (not building the layout)
     ball_cov: dict[str, np.ndarray]  # segment -> (T, 3, 3) covariance of its exp-map coordinates
     warnings: tuple[str, ...] = ()
     events: tuple[dict, ...] = field(default_factory=tuple)
@@ -183,8 +183,8 @@ def run_filter(
         raise ValueError("one readings array per sensor")
     present_mask = [np.all(np.isfinite(z), axis=1) for z in readings]
     with threadpool_limits(1):
-        t_start = _time.perf_counter()
         layout = layout or build_layout(body, sensors, options)
+        t_start = _time.perf_counter()  # the estimator loop (not the model analysis above)
         warnings = list(layout.warnings)
         events: list[dict] = []
         n, names_kin = layout.n, layout.kinematic_names()

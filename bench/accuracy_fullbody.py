@@ -1,0 +1,56 @@
+"""Accuracy and consistency of the filter on the built-in fullbody model from markers only (simulated).
+
+    python bench/accuracy_fullbody.py [--duration 20] [--rate 60] [--seed 1] [--no-miscalibration]
+
+Prints, per rotational coordinate, the RMSE over the second half (deg) and error/std, the marker-placement
+error of the prior and of the final estimate, and the parameters whose error/std exceeds 2. This is the
+measurement behind the fullbody notes on issue 3 (not a speed benchmark).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from kinefuse.api import estimate
+from kinefuse.sensors import load_model
+from kinefuse.sim.simulate import SimOptions, simulate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--rate", type=float, default=60.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-miscalibration", action="store_true")
+    a = ap.parse_args()
+    model = load_model("fullbody")
+    sim = simulate(model, SimOptions(duration=a.duration, rate=a.rate, seed=a.seed,
+                                     miscalibrate=not a.no_miscalibration))
+    res = estimate(model, sim.recording)
+    truth = lambda n: sim.truth[:, sim.truth_columns.index(n)]  # noqa: E731
+    late = sim.time >= sim.time[-1] / 2
+    body = model.body
+    print(f"{len(sim.time)} frames, {res.summary['frames_per_second']:.0f} frames/s, "
+          f"{res.summary['iterations_per_frame']:.2f} LM iterations per frame")
+    print("coordinate: RMSE over the second half (deg) / error/std")
+    for c in body.coord_names:
+        if body.coord_translational[body.coord_index(c)]:
+            continue
+        e = res.value(c) - truth(c)
+        print(f"  {c:18s} {np.degrees(np.sqrt(np.mean(e[late] ** 2))):6.2f} / "
+              f"{np.sqrt(np.mean((e / res.std(c))[late] ** 2)):5.2f}")
+    names = res.output.layout.params.names
+    pos = [n for n in names if ".position." in n]
+    prior = np.array([model.sensor(n.split(".")[0]).mean["xyz".index(n[-1])] - truth(n)[0] for n in pos])
+    end = np.array([res.value(n)[-1] - truth(n)[-1] for n in pos])
+    print(f"marker placement RMS error: prior {1000 * np.sqrt(np.mean(prior ** 2)):.1f} mm, "
+          f"end {1000 * np.sqrt(np.mean(end ** 2)):.1f} mm")
+    z = {n: float(np.sqrt(np.mean(((res.value(n) - truth(n)) / res.std(n))[late] ** 2))) for n in names}
+    over = {n: round(v, 1) for n, v in sorted(z.items(), key=lambda kv: -kv[1]) if v > 2}
+    print(f"parameters with error/std > 2: {len(over)} of {len(names)}: {over}")
+
+
+if __name__ == "__main__":
+    main()
