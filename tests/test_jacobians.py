@@ -4,7 +4,6 @@ near-zero and large (|θ| close to π) rotations."""
 import numpy as np
 import pytest
 
-from kinefuse.model import rotations as rot
 from kinefuse.model.kinematics import forward
 from kinefuse.sensors import DerivativeError, FrameState, Sensor, check_derivatives, load_model, numerical_jacobian
 

@@ -29,7 +29,7 @@ from .observability import unobservable_basis
 from .options import EstimationOptions
 from .reparam import reparameterise, rotation_blocks
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
-from .update import Status, map_update
+from .update import map_update
 
 Progress = Callable[[int, int], None]
 

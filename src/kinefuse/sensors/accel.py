@@ -31,7 +31,7 @@ class Accel(Sensor):
         return rot.tmatvec(rot.exp(params[..., 3:6]), rot.tmatvec(kin.R[..., k, :, :], acc)) + params[..., 6:9]
 
     def jacobian(self, body, state, kin, params, z=None):
-        k, n = self.segment, body.ncoords
+        k = self.segment
         s = params[0:3]
         x, xd, xdd = point(kin, k, s)
         J, Jd, Jdd = point_jacobian(body, kin, k, x, xd, xdd)

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..model.body import Body
 from ..model.kinematics import Kinematics, forward
-from ..model.spec import SpecError, _Where, check_name, number, vector
+from ..model.spec import _Where, check_name, number, vector
 
 BLOCKS = ("q", "qd", "qdd", "offset", "params")
 
