@@ -233,6 +233,7 @@ def run_filter(
             if not started and present and determines_coordinates(layout, frame, X):
                 started, started_frame = True, k
                 frame = _Frame(layout, present, True)
+            reinit_now = reinit  # solving from the prior: more iterations, information at the optimum
             iters = max(options.max_iterations, 50) if reinit else options.max_iterations
             initial = None
             if frame.m and not reinit and k > 0:
@@ -242,8 +243,10 @@ def run_filter(
                     rejected[sensors[i].name] += 1
                 # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
                 all_rejected = all_rejected + 1 if frame.m <= m_all / 2 else 0
+            X_lin = X  # where the posterior information is evaluated (the prediction, by default)
             try:
-                res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial)
+                res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
+                                 covariance_at_prediction=options.information_at == "prediction" and not reinit)
                 ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
             except np.linalg.LinAlgError:
                 res, ok = None, False
@@ -277,11 +280,14 @@ def run_filter(
                 X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
                 res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance)
+                X_lin = res.X
                 bad_run, reinit, recovered, last_reinit, all_rejected = 0, False, False, k, 0
+            if options.information_at == "optimum" or reinit_now or frame.m == 0:
+                X_lin = res.X
             X, P = res.X, res.P
             if D.shape[1] and frame.m and frame.use_params:
                 H = res.H
-                D = D - (P @ H.T) @ (H @ D + frame.alpha_jacobian(X))
+                D = D - (P @ H.T) @ (H @ D + frame.alpha_jacobian(X_lin))
             X, P, D, _ = reparameterise(layout, X, P, D, rblocks)
             iterations[k] = res.iterations
             status.append(res.status.name)

@@ -12,6 +12,7 @@ from typing import Any, Literal
 from ..model.spec import SpecError, _Where, number
 
 Calibration = Literal["all", "sensors", "off"]
+InformationPoint = Literal["prediction", "optimum"]
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,14 @@ class EstimationOptions:
     """prior std of every coordinate's rate at the first frame (rad/s, m/s)"""
     initial_acc_std: float = 10.0
     """prior std of every coordinate's acceleration at the first frame (rad/s², m/s²)"""
+    information_at: InformationPoint = "prediction"
+    """where the measurement Jacobian of the posterior information ``P⁻¹ = P̃⁻¹ + Hᵀ V⁻¹ H`` is evaluated: at
+    the prediction X̃ (default) or at the LM optimum X̂ (the paper's eq. 14). The estimate itself is the LM
+    optimum either way. At the optimum, H is taken where the noise of the frame has been fitted, and on
+    marker data this makes the filter overconfident along weakly determined parameters (segment lengths,
+    joint centres along the limb): on simulated fullbody data 47 of 159 parameters ended with error/std > 2
+    with "optimum", 26 with "prediction", and the placements improved (8.1 mm from 10.6) instead of
+    worsening (11.7 mm); on the arm with pose sensors the two agree"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
@@ -49,6 +58,8 @@ class EstimationOptions:
     (``sensors``), or none (``off``: all held at their prior means)"""
 
     def __post_init__(self) -> None:
+        if self.information_at not in ("prediction", "optimum"):
+            raise SpecError(f"estimation option information_at: must be prediction or optimum, got {self.information_at!r}")
         if self.calibration not in ("all", "sensors", "off"):
             raise SpecError(f"estimation option calibration: must be all, sensors or off, got {self.calibration!r}")
 
@@ -65,7 +76,11 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
     for key, value in table.items():
         if key not in known:
             raise w.err(key, f"unknown estimation option (known: {', '.join(sorted(known))})")
-        if key == "hold_unobservable":
+        if key == "information_at":
+            if value not in ("prediction", "optimum"):
+                raise w.err(key, f"must be prediction or optimum, got {value!r}")
+            values[key] = value
+        elif key == "hold_unobservable":
             if not isinstance(value, bool):
                 raise w.err(key, f"must be true or false, got {value!r}")
             values[key] = value

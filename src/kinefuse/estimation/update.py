@@ -5,7 +5,8 @@ masked out before this point), minimise
 
     E(X) = (X − X̃)ᵀ P̃⁻¹ (X − X̃) + r(X)ᵀ V⁻¹ r(X)
 
-then ``P⁻¹ = P̃⁻¹ + Hᵀ V⁻¹ H`` at the optimum. The step is taken in measurement space: with the LM damping
+then ``P⁻¹ = P̃⁻¹ + Hᵀ V⁻¹ H`` with ``H`` at the optimum (eq. 14) or, by choice, at the prediction.
+The step is taken in measurement space: with the LM damping
 on the prior term, ``((1 + λ) P̃⁻¹ + Hᵀ V⁻¹ H) δ = −P̃⁻¹ (X − X̃) + Hᵀ V⁻¹ r``, and since every iterate keeps
 ``X − X̃ = P̃ y`` the step needs no inverse of ``P̃`` (whose eigenvalues span many decades) and only
 ``m x m`` solves (``m`` residuals). The posterior is ``P = P̃ − B ᵀ B`` with ``B = L_S⁻¹ H P̃`` and
@@ -51,21 +52,24 @@ class UpdateResult:
     innovation: np.ndarray  # whitened residuals at the prediction
     S_diag: np.ndarray  # diag of the whitened innovation covariance H P̃ Hᵀ + I at the prediction
     log: list[dict] = field(default_factory=list)
-    H: np.ndarray | None = None  # whitened Jacobian at the optimum
+    H: np.ndarray | None = None  # whitened Jacobian the posterior was computed with
     r: np.ndarray | None = None  # whitened residuals at the optimum
 
 
 def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
-    initial: tuple[np.ndarray, np.ndarray] | None = None,
+    initial: tuple[np.ndarray, np.ndarray] | None = None, covariance_at_prediction: bool = False,
 ) -> UpdateResult:
-    """``initial``: ``measure(X_pred)`` if the caller has it already."""
+    """``initial``: ``measure(X_pred)`` if the caller has it already. ``covariance_at_prediction``: evaluate
+    the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
+    ``EstimationOptions.information_at``)."""
     r, H = measure(X_pred) if initial is None else initial
     if r.size == 0:
         return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
     x = X_pred.copy()
     y = np.zeros_like(X_pred)
+    H0 = H
     HP = H @ P_pred
     S0 = HP @ H.T + np.eye(r.size)
     c0 = cho_factor(S0, lower=True)
@@ -117,6 +121,8 @@ def map_update(
                 status = Status.STALLED
                 break
     # posterior at the optimum (eq. 14 in Woodbury form)
+    if covariance_at_prediction:
+        H = H0
     HP = H @ P_pred
     S = HP @ H.T + np.eye(r.size)
     L = np.linalg.cholesky(S)
