@@ -1,5 +1,9 @@
 """The filter: predict (eqs. 6-8), MAP update by Levenberg-Marquardt (eq. 13), posterior (eq. 14), per frame.
 
+The posterior information uses the measurement Jacobian at the prediction by default, at the optimum
+(eq. 14 as written) with ``information_at = "optimum"``; see :class:`.options.EstimationOptions`.
+Readings whose normalised innovation exceeds a chi-square gate are rejected and counted.
+
 ``run_filter(body, sensors, time, readings, options)`` is a function of immutable inputs; the carry
 (``X``, ``P``) is explicit in the loop. Readings are one ``(T, dim)`` array per sensor with NaN where missing:
 shapes stay fixed, a reading with any non-finite component is masked out of that frame.
@@ -24,6 +28,7 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
+from .assemble import stack
 from .layout import StateLayout, build_params
 from .observability import unobservable_basis
 from .options import EstimationOptions
@@ -97,12 +102,7 @@ class _Frame:
         self.m = start
         self._alpha: dict[bytes, np.ndarray] = {}
         self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
-        self.own_of = {i: (own, pidx) for i, own, pidx in layout.params.sensor_slices}
         self.Ta = layout.params.std[:, None] * layout.G
-        groups: dict[type, list] = {}
-        for (i, z), (_, sl) in zip(present, self.rows):
-            groups.setdefault(type(layout.sensors[i]), []).append((i, z, sl))
-        self.groups = list(groups.items())
 
     def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
         """Whitened ``∂r/∂α`` (m x g): the Jacobian of the unobservable combinations (cached by ``measure``)."""
@@ -116,33 +116,15 @@ class _Frame:
 
     def measure(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         L = self.layout
-        body, n = L.body, L.n
         q, qd, qdd, beta = L.split(X)
         p = L.parameters(beta)
         offsets = L.offsets(p)
-        sp = L.sensor_params(p)
-        kin = forward(body, q, qd, qdd, offsets, columns=True)
+        kin = forward(L.body, q, qd, qdd, offsets, columns=True)
         state = FrameState(q, qd, qdd, offsets)
-        r = np.empty(self.m)
+        r, Hx, Hp = stack(L.body, L.sensors, L.params, self.present, L.sensor_params(p), state, kin,
+                          self.use_params)
         H = np.zeros((self.m, L.size))
-        Hp = np.zeros((self.m, len(L.params.names)))
-        m_o = len(L.params.offset_flat)
-        for cls, members in self.groups:
-            idx = [i for i, _, _ in members]
-            rows = np.concatenate([np.arange(sl.start, sl.stop) for _, _, sl in members])
-            rg, blocks, own = cls.evaluate_many([L.sensors[i] for i in idx], body, state, kin, [sp[i] for i in idx],
-                                                [z for _, z, _ in members])
-            r[rows] = rg
-            for b, blk in enumerate(("q", "qd", "qdd")):
-                if blocks[blk] is not None:
-                    H[rows, b * n : (b + 1) * n] = blocks[blk]
-            if self.use_params and L.nparams:
-                if blocks["offset"] is not None and m_o:
-                    Hp[rows, :m_o] = blocks["offset"][:, L.params.offset_flat]
-                for (i, _, sl), Jp in zip(members, own):
-                    if i in self.own_of and Jp is not None:
-                        o, pidx = self.own_of[i]
-                        Hp[sl, pidx] = Jp[:, o]
+        H[:, : 3 * L.n] = Hx
         r /= self.noise
         H /= self.noise[:, None]
         Ha = np.zeros((self.m, L.G.shape[1]))

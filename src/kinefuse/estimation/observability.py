@@ -22,6 +22,7 @@ import numpy as np
 from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
+from .assemble import stack
 from .layout import ParamIndex
 
 
@@ -41,24 +42,11 @@ def parameter_jacobians(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Noise-whitened ``H_x`` (m x 3n) and prior-whitened ``H_w`` (m x m_p) of every sensor at ``state``."""
     kin = forward(body, state.q, state.qd, state.qdd, state.offsets, columns=True)
-    n, m_o = body.ncoords, len(params.offset_flat)
-    own_of = {i: (own, pidx) for i, own, pidx in params.sensor_slices}
-    Hx, Hw = [], []
-    for i, s in enumerate(sensors):
-        J = s.jacobian(body, state, kin, s.mean)
-        hx = np.zeros((s.tangent_dim, 3 * n))
-        for b, blk in enumerate(("q", "qd", "qdd")):
-            if J.get(blk) is not None:
-                hx[:, b * n : (b + 1) * n] = J.get(blk)
-        hp = np.zeros((s.tangent_dim, len(params.names)))
-        if J.offset is not None and m_o:
-            hp[:, :m_o] = J.offset[:, params.offset_flat]
-        if i in own_of and J.params is not None:
-            own, pidx = own_of[i]
-            hp[:, pidx] = J.params[:, own]
-        Hx.append(hx / s.noise[:, None])
-        Hw.append(hp * params.std / s.noise[:, None])
-    return np.concatenate(Hx), np.concatenate(Hw)
+    means = [s.mean for s in sensors]
+    present = [(i, s.predict(body, kin, s.mean)) for i, s in enumerate(sensors)]
+    _, Hx, Hp = stack(body, sensors, params, present, means, state, kin)
+    noise = np.concatenate([s.noise for s in sensors])[:, None]
+    return Hx / noise, Hp * params.std / noise
 
 
 def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 30,
