@@ -657,3 +657,14 @@ def test_error_output_is_exactly_one_line(bad_runs):
         assert proc.returncode == 2
         assert proc.stdout == ""
         assert proc.stderr.count("\n") == 1 and proc.stderr.endswith("\n"), (case, proc.stderr)
+
+
+def test_out_that_is_a_file_is_refused_before_any_work(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    for args in (["estimate", "arm7", str(tmp_path / "none.csv"), "--out", str(f)],
+                 ["simulate", "arm7", "--duration", "1", "--rate", "10", "--out", str(f)]):
+        p = subprocess.run([sys.executable, "-m", "kinefuse", *args], capture_output=True, text=True)
+        assert p.returncode == 2
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "afile" in lines[0] and "not a folder" in lines[0], p.stderr

@@ -26,6 +26,12 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _check_out(out: Path) -> None:
+    """Refuse an output folder that cannot be one before any work is done."""
+    if out.exists() and not out.is_dir():
+        _fail(f"{out}: --out exists and is not a folder")
+
+
 @app.command()
 def simulate(
     model: str = typer.Argument(..., help="a TOML model spec or a built-in name (arm7, fullbody)"),
@@ -48,6 +54,7 @@ def simulate(
     from .sensors import load_model
     from .sim.simulate import SimOptions, simulate as run, write_simulation
 
+    _check_out(out)
     try:
         m = load_model(model)
         sliding = tuple(x.strip() for x in slide_sensors.split(",") if x.strip()) if slide_sensors else None
@@ -138,6 +145,7 @@ def estimate(
     """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""
     from .api import estimate as run
 
+    _check_out(out)
     try:
         if method not in ("filter", "smoother"):
             raise SpecError(f"--method: must be filter or smoother, got {method!r}")
