@@ -138,8 +138,8 @@ def estimate(
     model: str = typer.Argument(..., help="a TOML model spec or a built-in name (arm7, fullbody)"),
     recordings: list[Path] = typer.Argument(..., help="one or more CSV recordings, fused on one timeline"),
     out: Path = typer.Option(Path("kinefuse-out"), help="output folder"),
-    method: str = typer.Option("filter", help="filter | smoother"),
-    config: Optional[Path] = typer.Option(None, help="a TOML file with an [estimation] table"),
+    method: str = typer.Option("filter", help="filter | smoother (the smoother is not in this version)"),
+    config: Optional[Path] = typer.Option(None, help="a TOML file with an \\[estimation] table"),
     calibration: Optional[str] = typer.Option(None, help="all | sensors | off (default: the options' value, all)"),
 ) -> None:
     """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""
