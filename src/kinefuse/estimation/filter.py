@@ -310,7 +310,7 @@ def run_filter(
 
 
 def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float]
-          ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray], list[int]]:
+          ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray, np.ndarray], list[int]]:
     """Drop the readings whose normalised innovation ``r̃ᵀ S⁻¹ r̃`` (their block of ``S = H P̃ Hᵀ + I`` at
     the prediction) exceeds the gate for their dimension. Returns the frame kept, ``measure`` at the
     prediction for it, and the sensors dropped."""
@@ -327,11 +327,11 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float]
         if nis > gates[rows.stop - rows.start]:
             dropped.append(i)
     if not dropped:
-        return frame, (r, H), []
+        return frame, (r, H, HP), []
     kept = frame.without(set(dropped))
     keep = np.concatenate([np.arange(rows.start, rows.stop) for i, rows in frame.rows if i not in dropped] + [[]])
     keep = keep.astype(int)
-    return kept, (r[keep], H[keep]), dropped
+    return kept, (r[keep], H[keep], HP[keep]), dropped
 
 
 def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):

@@ -59,18 +59,19 @@ class UpdateResult:
 def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
-    initial: tuple[np.ndarray, np.ndarray] | None = None, covariance_at_prediction: bool = False,
+    initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
 ) -> UpdateResult:
-    """``initial``: ``measure(X_pred)`` if the caller has it already. ``covariance_at_prediction``: evaluate
+    """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item. ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``)."""
-    r, H = measure(X_pred) if initial is None else initial
+    r, H = measure(X_pred) if initial is None else initial[:2]
     if r.size == 0:
         return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
     x = X_pred.copy()
     y = np.zeros_like(X_pred)
     H0 = H
-    HP = H @ P_pred
+    HP = initial[2] if initial is not None and len(initial) > 2 else H @ P_pred
+    HP0 = HP
     S0 = HP @ H.T + np.eye(r.size)
     c0 = cho_factor(S0, lower=True)
     nis = float(r @ cho_solve(c0, r))
@@ -120,12 +121,13 @@ def map_update(
             if lam > 1e8:
                 status = Status.STALLED
                 break
-    # posterior at the optimum (eq. 14 in Woodbury form)
+    # posterior at the optimum (eq. 14 in Woodbury form), or with the Jacobian at the prediction
     if covariance_at_prediction:
-        H = H0
-    HP = H @ P_pred
-    S = HP @ H.T + np.eye(r.size)
-    L = np.linalg.cholesky(S)
+        H, HP = H0, HP0
+        L = np.tril(c0[0])  # the factor of S = H P̃ Hᵀ + I at the prediction, computed above
+    else:
+        HP = H @ P_pred
+        L = np.linalg.cholesky(HP @ H.T + np.eye(r.size))
     B = solve_triangular(L, HP, lower=True)
     P = P_pred - B.T @ B
     P = (P + P.T) / 2
