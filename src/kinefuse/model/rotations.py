@@ -18,6 +18,9 @@ import math
 
 import numpy as np
 
+_I3 = np.eye(3)
+_I3.setflags(write=False)
+
 # Below this angle (rad) the closed forms lose digits to cancellation and the Taylor series take over.
 _SERIES_ANGLE = 1.0
 _SERIES_TERMS = 12
@@ -177,7 +180,7 @@ def exp(r: np.ndarray) -> np.ndarray:
     if r.ndim == 1:
         A, B, _ = _abc_scalar(float(r @ r), 0)
         K = hat(r)
-        return np.eye(3) + A * K + B * (K @ K)
+        return _I3 + A * K + B * (K @ K)
     A, B, _ = _abc(np.einsum("...i,...i->...", r, r))
     K = hat(r)
     return np.eye(3) + A[..., None, None] * K + B[..., None, None] * (K @ K)
@@ -189,7 +192,7 @@ def left_jacobian(r: np.ndarray) -> np.ndarray:
     _, B, C = _abc(np.einsum("...i,...i->...", r, r))
     K = hat(r)
     if r.ndim == 1:
-        return np.eye(3) + B * K + C * (K @ K)
+        return _I3 + B * K + C * (K @ K)
     return np.eye(3) + B[..., None, None] * K + C[..., None, None] * (K @ K)
 
 
@@ -207,6 +210,8 @@ def left_jacobian_inv(r: np.ndarray) -> np.ndarray:
     t = np.sqrt(np.where(big, s, 1.0))
     D = np.where(big, 1 / t**2 - (1 + np.cos(t)) / (2 * t * np.sin(t)), D)
     K = hat(r)
+    if r.ndim == 1:
+        return _I3 - 0.5 * K + float(D) * (K @ K)
     return np.eye(3) - 0.5 * K + D[..., None, None] * (K @ K)
 
 
@@ -229,7 +234,7 @@ def left_jacobian_jet(
         K01 = K0 @ K1
         Q1 = K10 + K01
         Q2 = K2 @ K0 + 2 * (K1 @ K1) + K0 @ K2
-        J0 = np.eye(3) + B0 * K0 + C0 * Q0
+        J0 = _I3 + B0 * K0 + C0 * Q0
         J1 = B1 * K0 + B0 * K1 + C1 * Q0 + C0 * Q1
         J2 = B2 * K0 + 2 * B1 * K1 + B0 * K2 + C2 * Q0 + 2 * C1 * Q1 + C0 * Q2
         return J0, J1, J2

@@ -38,11 +38,24 @@ class Pose(Sensor):
         return np.concatenate([pred[..., :3] + e[..., :3], om.add_noise(pred[..., 3:], e[..., 3:])], -1)
 
     def jacobian(self, body, state, kin, params, z=None):
+        return self._linearise(body, kin, params, z)[1]
+
+    def _linearise(self, body, kin, params, z):
+        """Residual (when ``z`` is given) and Jacobian of one frame, sharing the prediction's work."""
         k, n = self.segment, body.ncoords
-        x = kin.p[k] + rot.matvec(kin.R[k], params[0:3])
+        Rk = kin.R[k]
+        x = kin.p[k] + Rk @ params[0:3]
         (Jq,) = point_jacobian(body, kin, k, x)
-        q_pred = rot.quat_from_matrix(kin.R[k] @ rot.exp(params[3:6]))
-        Jinv, R_pred = om.tangent_map(q_pred, None if z is None else z[3:])
+        R_pred = Rk @ rot.exp(params[3:6])
+        q_pred = rot.quat_from_matrix(R_pred)
+        r = None
+        if z is None:
+            Jinv = np.eye(3)
+        else:
+            z = np.asarray(z, dtype=float)
+            r_rot = om.residual(z[3:], q_pred)
+            r = np.concatenate([z[:3] - x, r_rot])
+            Jinv = rot.left_jacobian_inv(r_rot)
         Hq = np.zeros((6, n))
         Hq[:3] = Jq
         chain = body.chain_coords[k]
@@ -50,9 +63,21 @@ class Pose(Sensor):
         Ho = np.zeros((6, body.nsegments * 3))
         Ho[:3] = offset_jacobian(body, kin, k)
         Hp = np.zeros((6, 6))
-        Hp[:3, :3] = kin.R[k]
+        Hp[:3, :3] = Rk
         Hp[3:, 3:] = Jinv @ rot.right_jacobian(params[3:6])
-        return Jacobian(q=Hq, offset=Ho, params=Hp)
+        return r, Jacobian(q=Hq, offset=Ho, params=Hp)
+
+    @classmethod
+    def evaluate_many(cls, sensors, body, state, kin, params, zs):
+        rs, Hq, Ho, own = [], [], [], []
+        for s, p, z in zip(sensors, params, zs):
+            r, J = s._linearise(body, kin, p, z)
+            rs.append(r)
+            Hq.append(J.q)
+            Ho.append(J.offset)
+            own.append(J.params)
+        return np.concatenate(rs), {"q": np.concatenate(Hq), "qd": None, "qdd": None,
+                                    "offset": np.concatenate(Ho)}, own
 
     @classmethod
     def from_spec(cls, table, body, w):
