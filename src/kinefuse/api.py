@@ -16,7 +16,7 @@ import numpy as np
 from .estimation.filter import FilterOutput, run_filter
 from .estimation.options import EstimationOptions, parse_options
 from .io.bind import bind, read_recordings
-from .io.recording import Recording
+from .io.recording import Recording, merge
 from .io.results import write_netcdf, write_states_csv, write_summary
 from .model.spec import SpecError, read_toml
 from .sensors.registry import Model, load_model
@@ -51,7 +51,6 @@ class Result:
     model: Model
     output: FilterOutput
     method: str
-    trial: str = "trial"
 
     @property
     def time(self) -> np.ndarray:
@@ -187,10 +186,7 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         recs.append(read_recordings(paths))
     if not recs:
         raise SpecError("no recording given")
-    from .io.recording import merge
-
     rec = recs[0] if len(recs) == 1 else merge(recs)
     readings = bind(model, rec)
     out = run_filter(model.body, model.sensors, rec.time, readings, options, progress)
-    trial = Path(rec.source.split(" + ")[0]).stem or "trial"
-    return Result(model, out, method, trial)
+    return Result(model, out, method)
