@@ -668,3 +668,20 @@ def test_out_that_is_a_file_is_refused_before_any_work(tmp_path):
         assert p.returncode == 2
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and "afile" in lines[0] and "not a folder" in lines[0], p.stderr
+
+
+def test_many_unobservable_combinations_are_counted_on_stderr_and_listed_in_the_summary(tmp_path):
+    sim = tmp_path / "fb"
+    subprocess.run([sys.executable, "-m", "kinefuse", "simulate", "fullbody", "--duration", "1", "--rate", "20",
+                    "--seed", "1", "--out", str(sim)], check=True, capture_output=True)
+    out = tmp_path / "est"
+    p = subprocess.run([sys.executable, "-m", "kinefuse", "estimate", "fullbody", str(sim / "recording.csv"),
+                        "--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    n = len(summary["unobservable"])
+    assert n > 3 and all(w in summary["warnings"] for w in summary["unobservable"])
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert all(ln.startswith("kinefuse: warning:") for ln in lines)
+    assert sum(f"{n} combinations of parameters cannot be determined" in ln for ln in lines) == 1
+    assert not any(w in ln for w in summary["unobservable"] for ln in lines)

@@ -156,8 +156,13 @@ def estimate(
         _fail(str(e))
     except OSError as e:
         _fail(f"{getattr(e, 'filename', None) or out}: {e.strerror or e}")
+    unobservable = set(res.summary["unobservable"])
+    if len(unobservable) > 3:  # a full-body marker set has dozens: count them here, list them in the summary
+        typer.echo(f"kinefuse: warning: {len(unobservable)} combinations of parameters cannot be determined from "
+                   f"any data and are held at their prior (listed in {out / 'summary.json'})", err=True)
     for w in res.summary["warnings"]:
-        typer.echo(f"kinefuse: warning: {w}", err=True)
+        if len(unobservable) <= 3 or w not in unobservable:
+            typer.echo(f"kinefuse: warning: {w}", err=True)
     s = res.summary
     typer.echo(f"estimated {s['frames']} frames at {s['frames_per_second']:.0f} frames/s -> "
                + ", ".join(str(p) for p in written))
