@@ -102,7 +102,6 @@ class _Frame:
         self.m = start
         self._alpha: dict[bytes, np.ndarray] = {}
         self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
-        self.Ta = layout.params.std[:, None] * layout.G
 
     def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
         """Whitened ``∂r/∂α`` (m x g): the Jacobian of the unobservable combinations (cached by ``measure``)."""
@@ -131,7 +130,7 @@ class _Frame:
         if self.use_params and L.nparams:
             Hp /= self.noise[:, None]
             H[:, L.beta] = Hp @ L.T
-            Ha = Hp @ self.Ta
+            Ha = Hp @ L.T_alpha
         if len(self._alpha) >= 256:  # a frame's LM makes at most max_iterations + 1 evaluations
             self._alpha.pop(next(iter(self._alpha)))
         self._alpha[X.tobytes()] = Ha
@@ -201,7 +200,6 @@ def run_filter(
         good = (X0, P0)
         reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
         Tm = layout.T
-        sG = layout.params.std[:, None] * layout.G
         # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))
         # moved; the reported covariance adds D Dᵀ, so the error bars include what the data cannot tell.
         D = np.zeros((layout.size, layout.G.shape[1]))
@@ -290,7 +288,7 @@ def run_filter(
                 beta = X[layout.beta]
                 Pb = P[layout.beta, layout.beta]
                 mean[k, 3 * n :] = layout.parameters(beta)
-                E = Tm @ D[layout.beta] + sG
+                E = Tm @ D[layout.beta] + layout.T_alpha
                 var_p = np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1)
                 std[k, 3 * n :] = np.sqrt(var_p)
             for name, idx in balls.items():

@@ -14,6 +14,7 @@ Names follow FORMATS.md ``states.csv``: ``<segment>.<coord>``, ``.vel``, ``.acc`
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -58,10 +59,15 @@ class StateLayout:
     def beta(self) -> slice:
         return slice(3 * self.n, self.size)
 
-    @property
+    @cached_property
     def T(self) -> np.ndarray:
         """``∂p/∂β = diag(σ_p) N`` (``m_p × r``)."""
         return self.params.std[:, None] * self.N
+
+    @cached_property
+    def T_alpha(self) -> np.ndarray:
+        """``∂p/∂α = diag(σ_p) G`` (``m_p × g``): how the held combinations would move the parameters."""
+        return self.params.std[:, None] * self.G
 
     def kinematic_names(self) -> list[str]:
         c = list(self.body.coord_names)
