@@ -1,6 +1,6 @@
 """Accuracy and consistency of the filter on the built-in fullbody model from markers only (simulated).
 
-    python bench/accuracy_fullbody.py [--duration 20] [--rate 60] [--seed 1] [--no-miscalibration]
+    python bench/accuracy_fullbody.py [--duration 20] [--rate 60] [--seed 1] [--no-miscalibration] [--model fullbody]
 
 Prints, per rotational coordinate, the RMSE over the second half (deg) and error/std, the marker-placement
 error of the prior and of the final estimate, and the parameters whose error/std exceeds 2. This is the
@@ -24,8 +24,9 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-miscalibration", action="store_true")
+    ap.add_argument("--model", default="fullbody", help="built-in name or TOML (a variant of fullbody)")
     a = ap.parse_args()
-    model = load_model("fullbody")
+    model = load_model(a.model)
     sim = simulate(model, SimOptions(duration=a.duration, rate=a.rate, seed=a.seed,
                                      miscalibrate=not a.no_miscalibration))
     res = estimate(model, sim.recording)

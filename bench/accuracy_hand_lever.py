@@ -1,0 +1,69 @@
+"""The hand-lever drift of issue 3 in five seconds: a one-marker hand on a two-axis wrist (bench/models/hand_lever.toml).
+
+    python bench/accuracy_hand_lever.py [--duration 20] [--seed 1] [--noise 0.005] [--wrist-centre-known] [key=value ...]
+
+Simulated with no miscalibration (the priors' means are the truth), estimated with the filter; prints the error
+and reported std (mm, mrad) of FIN's lever, the wrist centre and the wrist angles at six times, and error/std over
+the second half. ``key=value`` pairs are EstimationOptions overrides (e.g. ``max_iterations=1``).
+Measured on 2026-12-14 (seed 1, 20 s, 60 Hz): FIN.position.x drifts to +38 mm with a reported std of 2.4 mm
+(error/std 13) at 5 mm noise, +20 mm at 1 mm noise, -8 mm at 0.01 mm; with the wrist centre known (offset_std 0)
+there is no drift (error/std 0.3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from kinefuse.api import estimate
+from kinefuse.estimation.options import EstimationOptions
+from kinefuse.sensors import load_model
+from kinefuse.sim.simulate import SimOptions, simulate
+
+MODEL = Path(__file__).with_name("models") / "hand_lever.toml"
+
+
+def _value(text: str):
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--noise", type=float, default=0.005, help="marker noise std (m)")
+    ap.add_argument("--wrist-centre-known", action="store_true", help="hand offset_std 0 (as Plug-in Gait)")
+    ap.add_argument("overrides", nargs="*", help="EstimationOptions overrides, key=value")
+    a = ap.parse_args()
+    text = MODEL.read_text().replace("noise = 0.005", f"noise = {a.noise!r}")
+    if a.wrist_centre_known:
+        text = text.replace("offset_std = 0.005", "offset_std = 0.0")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "hand_lever.toml"
+        path.write_text(text)
+        model = load_model(path)
+    opts = EstimationOptions(**{k: _value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
+    sim = simulate(model, SimOptions(duration=a.duration, rate=60.0, seed=a.seed, miscalibrate=False))
+    res = estimate(model, sim.recording, options=opts)
+    late = sim.time >= sim.time[-1] / 2
+    idx = np.linspace(0, len(sim.time) - 1, 6).astype(int)
+    print("error / reported std at t =", ", ".join(f"{sim.time[i]:.1f}" for i in idx), "s (mm or mrad)")
+    for name in ("FIN.position.x", "hand.offset.z", "FIN.position.y", "hand.ry", "hand.rz"):
+        if name not in res.names:
+            continue
+        e = res.value(name) - sim.truth[:, sim.truth_columns.index(name)]
+        s = res.std(name)
+        cells = " ".join(f"{1000 * e[i]:7.1f}/{1000 * s[i]:5.1f}" for i in idx)
+        print(f"  {name:16s} {cells}   error/std {np.sqrt(np.mean((e / s)[late] ** 2)):.2f}")
+
+
+if __name__ == "__main__":
+    main()
