@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 
@@ -51,6 +51,7 @@ class Result:
     model: Model
     output: FilterOutput
     method: str
+    notes: tuple[str, ...] = ()  # from reading and binding the recordings (ignored labels, absent markers)
 
     @property
     def time(self) -> np.ndarray:
@@ -122,7 +123,7 @@ class Result:
         summary["status"] = {s: o.status.count(s) for s in sorted(set(o.status))}
         summary["events"] = list(o.events)
         summary["rejected"] = {k: v for k, v in o.rejected.items() if v}
-        summary["warnings"] = list(o.warnings)
+        summary["warnings"] = list(self.notes) + list(o.warnings)
         return summary
 
     def anatomical_angles(self, segment: str, sequence: str) -> tuple[np.ndarray, np.ndarray]:
@@ -153,7 +154,7 @@ def load_options(model: Model, config: str | Path | None = None, calibration: st
     opts = parse_options(model.estimation, model.source)
     if config is not None:
         data = read_toml(config, "config file")
-        table = data.get("estimation", data)
+        table = data.get("estimation", {k: v for k, v in data.items() if k != "recording"})
         if not isinstance(table, dict):
             raise SpecError(f"{config}: estimation: must be a table")
         opts = parse_options(table, str(config), opts)
@@ -166,11 +167,14 @@ def load_options(model: Model, config: str | Path | None = None, calibration: st
 
 def estimate(model: Model | str | Path, *recordings: Recording | str | Path, method: Method = "filter",
              options: EstimationOptions | None = None, config: str | Path | None = None,
-             calibration: str | None = None, progress: Callable[[int, int], None] | None = None) -> Result:
+             calibration: str | None = None, progress: Callable[[int, int], None] | None = None,
+             lab_axes: Sequence[str] | None = None) -> Result:
     """Estimate the movement (and calibration) in ``recordings`` with ``model``.
 
-    ``model``: a :class:`Model`, a TOML path or a built-in name; ``recordings``: Recording objects or CSV
-    paths, fused on one timeline. Raises :class:`SpecError` for bad input.
+    ``model``: a :class:`Model`, a TOML path or a built-in name; ``recordings``: Recording objects or paths
+    (CSV, TRC, C3D), fused on one timeline. ``lab_axes`` turns marker files' lab axes into the model's (e.g.
+    ``("x", "z", "-y")`` for a Z-up lab and a Y-up model; default: a ``[recording] lab_axes`` entry of the
+    ``config`` file, else the file's axes as they are). Raises :class:`SpecError` for bad input.
     """
     if not isinstance(model, Model):
         model = load_model(model)
@@ -182,11 +186,30 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         options = replace(options, calibration=calibration)
     recs = [r for r in recordings if isinstance(r, Recording)]
     paths = [r for r in recordings if not isinstance(r, Recording)]
+    if lab_axes is None and config is not None:
+        lab_axes = _recording_table(config).get("lab_axes")
     if paths:
-        recs.append(read_recordings(paths))
+        recs.append(read_recordings(paths, lab_axes))
     if not recs:
         raise SpecError("no recording given")
     rec = recs[0] if len(recs) == 1 else merge(recs)
-    readings = bind(model, rec)
+    notes: list[str] = []
+    readings = bind(model, rec, notes)
     out = run_filter(model.body, model.sensors, rec.time, readings, options, progress)
-    return Result(model, out, method)
+    return Result(model, out, method, tuple(notes))
+
+
+def _recording_table(config: str | Path) -> dict:
+    """The ``[recording]`` table of a config file (``lab_axes``), checked."""
+    data = read_toml(config, "config file")
+    table = data.get("recording", {})
+    if not isinstance(table, dict):
+        raise SpecError(f"{config}: recording: must be a table")
+    unknown = sorted(set(table) - {"lab_axes"})
+    if unknown:
+        raise SpecError(f"{config}: recording: unknown key(s) {', '.join(unknown)} (known: lab_axes)")
+    if "lab_axes" in table:
+        from .io.markers import lab_rotation
+
+        lab_rotation(table["lab_axes"], f"{config}: recording.lab_axes")
+    return table

@@ -136,10 +136,12 @@ class _progress:
 @app.command()
 def estimate(
     model: str = typer.Argument(..., help="a TOML model spec or a built-in name (arm7, fullbody)"),
-    recordings: list[Path] = typer.Argument(..., help="one or more CSV recordings, fused on one timeline"),
+    recordings: list[Path] = typer.Argument(..., help="one or more recordings (CSV, TRC, C3D), fused on one "
+                                                      "timeline"),
     out: Path = typer.Option(Path("kinefuse-out"), help="output folder"),
     method: str = typer.Option("filter", help="filter | smoother (the smoother is not in this version)"),
-    config: Optional[Path] = typer.Option(None, help="a TOML file with an \\[estimation] table"),
+    config: Optional[Path] = typer.Option(None, help="a TOML file with an \\[estimation] table (and a "
+                                                     "\\[recording] table: lab_axes)"),
     calibration: Optional[str] = typer.Option(None, help="all | sensors | off (default: the options' value, all)"),
 ) -> None:
     """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""

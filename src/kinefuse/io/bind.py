@@ -1,39 +1,81 @@
-"""Bind a recording's columns to a model's sensors: one ``(T, dim)`` array per sensor, NaN where missing."""
+"""Bind a recording's columns to a model's sensors: one ``(T, dim)`` array per sensor, NaN where missing.
+
+Recordings: CSV (FORMATS.md), TRC and C3D marker files. Columns of a CSV must match the model's sensors
+exactly; marker files are taken as labs write them: labels that match no sensor are listed and ignored, and
+marker sensors the files do not have are listed and have no readings (see :func:`bind`).
+"""
 
 from __future__ import annotations
 
 import difflib
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from ..model.spec import SpecError
 from ..sensors.registry import Model
 from .recording import Recording, merge, read_csv
+from .trc import read_trc
 
 
-def read_recordings(paths: list[str | Path]) -> Recording:
-    """Read one or more recordings (CSV) and fuse them on one timeline."""
-    recs = []
-    for p in paths:
-        p = Path(p)
-        suffix = p.suffix.lower()
-        if suffix in ("", ".csv", ".txt"):
-            recs.append(read_csv(p))
-        else:
-            raise SpecError(f"{p}: unsupported recording format {suffix!r} (this version reads CSV recordings)")
+def read_recording(path: str | Path, lab_axes: Sequence[str] | None = None) -> Recording:
+    """Read one recording by its suffix: ``.csv`` (or none), ``.trc``, ``.c3d``. ``lab_axes`` turns a marker
+    file's lab axes into the model's (:func:`.markers.lab_rotation`); CSV recordings are in the model frame."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix in ("", ".csv", ".txt"):
+        return read_csv(p)
+    if suffix == ".trc":
+        return read_trc(p, lab_axes)[0]
+    if suffix == ".c3d":
+        from .c3d import read_c3d
+
+        return read_c3d(p, lab_axes)[0]
+    raise SpecError(f"{p}: unsupported recording format {suffix!r} (kinefuse reads .csv, .trc and .c3d)")
+
+
+def read_recordings(paths: list[str | Path], lab_axes: Sequence[str] | None = None) -> Recording:
+    """Read one or more recordings and fuse them on one timeline."""
+    recs = [read_recording(p, lab_axes) for p in paths]
     if not recs:
         raise SpecError("no recording given")
     return recs[0] if len(recs) == 1 else merge(recs)
 
 
-def bind(model: Model, recording: Recording) -> list[np.ndarray]:
-    """Each sensor's readings in component order. Every model column must be present and every recording
-    column must belong to a sensor; otherwise one line lists what is missing and what is extra."""
+def bind(model: Model, recording: Recording, notes: list[str] | None = None) -> list[np.ndarray]:
+    """Each sensor's readings in component order.
+
+    Every model column must be present and every recording column must belong to a sensor; otherwise one line
+    lists what is missing and what is extra. Marker-file columns (``recording.ignorable``) are the exception:
+    those that match no sensor are ignored, and when the recording has marker-file columns, the model's marker
+    sensors absent from it have no readings (NaN); both are described in ``notes`` (appended to), one line each.
+    """
     wanted = model.columns
     have = set(recording.columns)
     missing = [c for c in wanted if c not in have]
     extra = [c for c in recording.columns if c not in set(wanted)]
+    lenient = [] if notes is None else notes
+    if recording.ignorable:
+        markers = [s for s in model.sensors if s.kind == "marker"]
+        if not any(c in have for s in markers for c in s.columns):
+            labels = list(dict.fromkeys(c.rsplit(".", 1)[0] for c in recording.columns if c in recording.ignorable))
+            raise SpecError(f"{recording.source}: none of its {len(labels)} marker labels ({', '.join(labels[:8])}"
+                            f"{' ...' if len(labels) > 8 else ''}) is a marker of {model.body.name} "
+                            f"({', '.join(s.name for s in markers[:8]) or 'it has no markers'}"
+                            f"{' ...' if len(markers) > 8 else ''})")
+        ignored = [c for c in extra if c in recording.ignorable]
+        extra = [c for c in extra if c not in recording.ignorable]
+        absent = [s.name for s in model.sensors
+                  if s.kind == "marker" and not any(c in have for c in s.columns)]
+        missing = [c for c in missing if c.rsplit(".", 1)[0] not in set(absent)]
+        if ignored:
+            labels = list(dict.fromkeys(c.rsplit(".", 1)[0] for c in ignored))
+            lenient.append(f"{recording.source}: {len(labels)} marker(s) match no sensor of {model.body.name} "
+                           f"and are ignored: {', '.join(labels)}")
+        if absent:
+            lenient.append(f"{recording.source}: {len(absent)} marker sensor(s) of {model.body.name} are not in "
+                           f"the marker file(s) and have no readings: {', '.join(absent)}")
     if missing or extra:
         parts = []
         if missing:
@@ -47,7 +89,9 @@ def bind(model: Model, recording: Recording) -> list[np.ndarray]:
         raise SpecError(f"{recording.source}: columns do not match the sensors of {model.body.name}: "
                         + "; ".join(parts))
     index = {c: i for i, c in enumerate(recording.columns)}
-    out = [np.array(recording.values[:, [index[c] for c in s.columns]]) for s in model.sensors]
+    nan = np.full(recording.nframes, np.nan)
+    out = [np.stack([recording.values[:, index[c]] if c in index else nan for c in s.columns], axis=1)
+           for s in model.sensors]
     if not any(np.any(np.all(np.isfinite(z), axis=1)) for z in out):
         raise SpecError(f"{recording.source}: no usable reading (every reading is missing or non-finite)")
     return out

@@ -43,6 +43,8 @@ class Recording:
     ``columns``: ``C`` distinct names ``<sensor>.<component>`` (e.g. ``"hand_pose.x"``).
     ``values``: ``(T, C)`` float64 in SI units; NaN where a reading is missing.
     ``source``: where the readings came from (a file name), used in error messages.
+    ``ignorable``: columns from marker files (TRC, C3D); when binding to a model, those that match no sensor
+    are listed and ignored rather than refused (a lab's marker set rarely equals the model's).
 
     The arrays are read-only copies; a recording is never modified after it is built.
     """
@@ -51,6 +53,7 @@ class Recording:
     columns: tuple[str, ...]
     values: np.ndarray
     source: str = "<recording>"
+    ignorable: frozenset[str] = frozenset()
 
     def __post_init__(self) -> None:
         src = self.source
@@ -81,6 +84,7 @@ class Recording:
         object.__setattr__(self, "time", _ro(time))
         object.__setattr__(self, "values", _ro(values))
         object.__setattr__(self, "columns", columns)
+        object.__setattr__(self, "ignorable", frozenset(self.ignorable) & frozenset(columns))
 
     @property
     def nframes(self) -> int:
@@ -383,4 +387,5 @@ def merge(recordings: Iterable[Recording], tolerance: float = MERGE_TOLERANCE) -
         start += r.nframes
         col += len(r.columns)
     columns = tuple(c for r in recs for c in r.columns)
-    return Recording(time, columns, values, " + ".join(r.source for r in recs))
+    return Recording(time, columns, values, " + ".join(r.source for r in recs),
+                     frozenset().union(*(r.ignorable for r in recs)))
