@@ -1,6 +1,7 @@
 """Accuracy and consistency of the filter on the built-in fullbody model from markers only (simulated).
 
     python bench/accuracy_fullbody.py [--duration 20] [--rate 60] [--seed 1] [--no-miscalibration] [--model fullbody]
+                                       [--method filter|smoother]
 
 Prints, per rotational coordinate, the RMSE over the second half (deg) and error/std, the marker-placement
 error of the prior and of the final estimate, and the parameters whose error/std exceeds 2. This is the
@@ -24,12 +25,13 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-miscalibration", action="store_true")
+    ap.add_argument("--method", default="filter", choices=("filter", "smoother"))
     ap.add_argument("--model", default="fullbody", help="built-in name or TOML (a variant of fullbody)")
     a = ap.parse_args()
     model = load_model(a.model)
     sim = simulate(model, SimOptions(duration=a.duration, rate=a.rate, seed=a.seed,
                                      miscalibrate=not a.no_miscalibration))
-    res = estimate(model, sim.recording)
+    res = estimate(model, sim.recording, method=a.method)
     truth = lambda n: sim.truth[:, sim.truth_columns.index(n)]  # noqa: E731
     late = sim.time >= sim.time[-1] / 2
     body = model.body

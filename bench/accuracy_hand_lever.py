@@ -1,6 +1,6 @@
 """The hand-lever drift of issue 3 in five seconds: a one-marker hand on a two-axis wrist (bench/models/hand_lever.toml).
 
-    python bench/accuracy_hand_lever.py [--duration 20] [--seed 1] [--noise 0.005] [--wrist-centre-known] [key=value ...]
+    python bench/accuracy_hand_lever.py [--duration 20] [--seed 1] [--noise 0.005] [--method filter|smoother] [--wrist-centre-known] [key=value ...]
 
 Simulated with no miscalibration (the priors' means are the truth), estimated with the filter; prints the error
 and reported std (mm, mrad) of FIN's lever, the wrist centre and the wrist angles at six times, and error/std over
@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--noise", type=float, default=0.005, help="marker noise std (m)")
+    ap.add_argument("--method", default="filter", choices=("filter", "smoother"))
     ap.add_argument("--wrist-centre-known", action="store_true", help="hand offset_std 0 (as Plug-in Gait)")
     ap.add_argument("overrides", nargs="*", help="EstimationOptions overrides, key=value")
     a = ap.parse_args()
@@ -52,7 +53,7 @@ def main() -> None:
         model = load_model(path)
     opts = EstimationOptions(**{k: _value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
     sim = simulate(model, SimOptions(duration=a.duration, rate=60.0, seed=a.seed, miscalibrate=False))
-    res = estimate(model, sim.recording, options=opts)
+    res = estimate(model, sim.recording, method=a.method, options=opts)
     late = sim.time >= sim.time[-1] / 2
     idx = np.linspace(0, len(sim.time) - 1, 6).astype(int)
     print("error / reported std at t =", ", ".join(f"{sim.time[i]:.1f}" for i in idx), "s (mm or mrad)")

@@ -15,6 +15,7 @@ import numpy as np
 
 from .estimation.filter import FilterOutput, run_filter
 from .estimation.options import EstimationOptions, parse_options
+from .estimation.smoother import run_smoother
 from .io.bind import bind, read_recordings
 from .io.recording import Recording, merge
 from .io.results import write_netcdf, write_states_csv, write_summary
@@ -178,8 +179,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     """
     if not isinstance(model, Model):
         model = load_model(model)
-    if method != "filter":
-        raise SpecError(f"--method {method}: only the filter is available in this version")
+    if method not in ("filter", "smoother"):
+        raise SpecError(f"--method: must be filter or smoother, got {method!r}")
     if options is None:
         options = load_options(model, config, calibration)
     elif calibration is not None:
@@ -195,7 +196,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     rec = recs[0] if len(recs) == 1 else merge(recs)
     notes: list[str] = []
     readings = bind(model, rec, notes)
-    out = run_filter(model.body, model.sensors, rec.time, readings, options, progress)
+    run = run_smoother if method == "smoother" else run_filter
+    out = run(model.body, model.sensors, rec.time, readings, options, progress)
     return Result(model, out, method, tuple(notes))
 
 

@@ -139,7 +139,7 @@ def estimate(
     recordings: list[Path] = typer.Argument(..., help="one or more recordings (CSV, TRC, C3D), fused on one "
                                                       "timeline"),
     out: Path = typer.Option(Path("kinefuse-out"), help="output folder"),
-    method: str = typer.Option("filter", help="filter | smoother (the smoother is not in this version)"),
+    method: str = typer.Option("filter", help="filter (causal, real time) | smoother (offline: every frame uses the whole trial)"),
     config: Optional[Path] = typer.Option(None, help="a TOML file with an \\[estimation] table (and a "
                                                      "\\[recording] table: lab_axes)"),
     calibration: Optional[str] = typer.Option(None, help="all | sensors | off (default: the options' value, all)"),

@@ -64,6 +64,17 @@ class FilterOutput:
     rejected: dict[str, int] = field(default_factory=dict)  # sensor -> readings rejected as outliers
 
 
+@dataclass(frozen=True, eq=False)
+class FrameTrace:
+    """One frame of a filter run, as :func:`run_filter` processed it."""
+
+    used: tuple[int, ...]  # sensors whose readings were used (present and not rejected)
+    use_params: bool  # the parameters were estimated (after start-up)
+    reset: bool  # the kinematic states were re-initialised from the prior before this frame's update
+    flipped: tuple[str, ...]  # segments whose rotation vector was flipped (Grassia) after the update
+    X: np.ndarray  # the posterior mean (after any flip)
+
+
 def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions) -> StateLayout:
     params = build_params(body, sensors, options.calibration, options.offset_drift, options.sensor_drift)
     N, G, desc = unobservable_basis(body, sensors, params)
@@ -156,8 +167,14 @@ def determines_coordinates(layout: StateLayout, frame: _Frame, X: np.ndarray) ->
 def run_filter(
     body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, readings: list[np.ndarray],
     options: EstimationOptions = EstimationOptions(), progress: Progress | None = None,
-    layout: StateLayout | None = None,
+    layout: StateLayout | None = None, trace: list | None = None,
 ) -> FilterOutput:
+    """The filter over ``time`` (T,) and ``readings`` (one ``(T, dim)`` array per sensor, NaN where missing).
+
+    ``trace``: if a list, one :class:`FrameTrace` per frame is appended (what the smoother needs to re-run the
+    frame: the readings used after gating, whether the parameters were estimated, a re-initialisation, the
+    Grassia flips, and the posterior mean).
+    """
     time = np.asarray(time, dtype=float)
     T = len(time)
     if len(readings) != len(sensors):
@@ -181,8 +198,7 @@ def run_filter(
         res_sq = {key: 0.0 for g in groups for key, _ in g}
         res_n = {key: 0 for g in groups for key, _ in g}
         inn_sq = {key: 0.0 for g in groups for key, _ in g}
-        balls = {seg.name: np.arange(body.coord_slice(k).stop - 3, body.coord_slice(k).stop)
-                 for k, seg in enumerate(body.segments) if seg.joint.type in ("ball", "free")}
+        balls = ball_blocks(body)
         ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
         rblocks = rotation_blocks(layout)
         jerk_var = jerk_variances(layout, options.jerk_std)
@@ -199,7 +215,6 @@ def run_filter(
         gates = {d: float(chi2.ppf(1 - options.outlier_probability, d)) for d in {s.tangent_dim for s in sensors}}
         good = (X0, P0)
         reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
-        Tm = layout.T
         # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))
         # moved; the reported covariance adds D Dᵀ, so the error bars include what the data cannot tell.
         D = np.zeros((layout.size, layout.G.shape[1]))
@@ -268,7 +283,10 @@ def run_filter(
             if D.shape[1] and frame.m and frame.use_params:
                 H = res.H
                 D = D - (P @ H.T) @ (H @ D + frame.alpha_jacobian(X_lin))
-            X, P, D, _ = reparameterise(layout, X, P, D, rblocks)
+            X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
+            if trace is not None:
+                trace.append(FrameTrace(tuple(i for i, _ in frame.present), frame.use_params, diverged,
+                                        tuple(flipped), X.copy()))
             iterations[k] = res.iterations
             status.append(res.status.name)
             nis[k], dof[k] = res.nis, frame.m
@@ -281,19 +299,7 @@ def run_filter(
                         res_sq[key] += float(np.sum((r_post[sub] * s.noise[part]) ** 2))
                         res_n[key] += len(sub)
                         inn_sq[key] += float(np.sum(res.innovation[sub] ** 2 / res.S_diag[sub]))
-            # reported quantities: kinematic states, then p = p̄ + diag(σ) (N β + G·0)
-            mean[k, : 3 * n] = X[: 3 * n]
-            std[k, : 3 * n] = np.sqrt(np.diag(P)[: 3 * n] + np.sum(D[: 3 * n] ** 2, 1))
-            if len(layout.params.names):
-                beta = X[layout.beta]
-                Pb = P[layout.beta, layout.beta]
-                mean[k, 3 * n :] = layout.parameters(beta)
-                E = Tm @ D[layout.beta] + layout.T_alpha
-                var_p = np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1)
-                std[k, 3 * n :] = np.sqrt(var_p)
-            for name, idx in balls.items():
-                Di = D[idx]
-                ball_cov[name][k] = P[np.ix_(idx, idx)] + Di @ Di.T
+            report(layout, X, P, D, mean[k], std[k], balls, ball_cov, k)
             if progress is not None:
                 progress(k + 1, T)
         seconds = _time.perf_counter() - t_start
@@ -305,6 +311,31 @@ def run_filter(
         warnings.append("no frame's readings determined every coordinate: the parameters were never estimated")
     return FilterOutput(time, names, mean, std, layout, iterations, tuple(status), nis, dof, res_sq, res_n,
                         inn_sq, started_frame, seconds, ball_cov, tuple(warnings), tuple(events), rejected)
+
+
+def ball_blocks(body: Body) -> dict[str, np.ndarray]:
+    """Segment -> state indices of its exponential-map coordinates (ball and free joints)."""
+    return {seg.name: np.arange(body.coord_slice(k).stop - 3, body.coord_slice(k).stop)
+            for k, seg in enumerate(body.segments) if seg.joint.type in ("ball", "free")}
+
+
+def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mean: np.ndarray, std: np.ndarray,
+           balls: dict[str, np.ndarray], ball_cov: dict[str, np.ndarray], k: int) -> None:
+    """Fill one frame's reported values and stds (and ball-joint covariances): the kinematic states, then the
+    parameters ``p = p̄ + diag(σ) (N β + G·0)``; every variance includes ``D Dᵀ`` (the held combinations)."""
+    n3 = 3 * layout.n
+    mean[:n3] = X[:n3]
+    std[:n3] = np.sqrt(np.diag(P)[:n3] + np.sum(D[:n3] ** 2, 1))
+    if len(layout.params.names):
+        Tm = layout.T
+        beta = X[layout.beta]
+        Pb = P[layout.beta, layout.beta]
+        mean[n3:] = layout.parameters(beta)
+        E = Tm @ D[layout.beta] + layout.T_alpha
+        std[n3:] = np.sqrt(np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1))
+    for name, idx in balls.items():
+        Di = D[idx]
+        ball_cov[name][k] = P[np.ix_(idx, idx)] + Di @ Di.T
 
 
 def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float]

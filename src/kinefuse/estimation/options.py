@@ -27,6 +27,10 @@ class EstimationOptions:
     a sensor's ``drift`` overrides it"""
     max_iterations: int = 10
     """Levenberg-Marquardt iterations per frame at most"""
+    smoother_passes: int = 5
+    """``--method smoother``: Gauss-Newton passes over the whole trial at most (each a forward filter on the
+    readings linearised at the current trajectory and a Rauch-Tung-Striebel backward pass); it stops earlier
+    when no state moves by more than ``step_tolerance`` posterior standard deviations"""
     step_tolerance: float = 0.1
     """stop iterating when the step, measured in prior standard deviations (``sqrt(δᵀ P̃⁻¹ δ)``), is below this"""
     initial_rate_std: float = 1.0
@@ -64,7 +68,7 @@ class EstimationOptions:
             raise SpecError(f"estimation option calibration: must be all, sensors or off, got {self.calibration!r}")
 
 
-_INT_FIELDS = {"max_iterations", "divergence_frames"}
+_INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes"}
 
 
 def parse_options(table: dict[str, Any], source: str = "<options>", base: EstimationOptions | None = None

@@ -1,0 +1,295 @@
+"""The smoother (``--method smoother``): the maximum a posteriori estimate of the whole trial.
+
+The same model as the filter (process model, priors, readings, held combinations) but every frame's estimate
+uses every reading of the trial, before and after it. The MAP trajectory is found by Gauss-Newton over the
+whole trial, each step an iterated Rauch-Tung-Striebel smoother (Bell 1994): a forward Kalman filter in which
+every frame's readings are linearised at the current trajectory (not at the frame's own prediction, as the
+filter must), then the backward RTS pass. The first trajectory is the filter's; passes stop when no state moves
+by more than ``step_tolerance`` posterior standard deviations, or after ``smoother_passes``.
+
+Why it matters beyond smoothing: the filter linearises each frame once, at estimates that the frame's own noise
+has moved; along combinations that the readings determine only through curvature (a one-marker hand: the
+wrist centre against the marker's lever), those linearisations bias the parameters and the filter drifts
+(``bench/accuracy_hand_lever.py``). Relinearising every frame at one trajectory removes that bias.
+
+What the filter decided is kept: the readings it rejected as outliers stay rejected, the parameters are held
+until its start-up frame, its re-initialisations break the kinematic chain (the parameters carry through).
+Exponential-map coordinates are smoothed in a continuous representation (the filter's Grassia flips undone)
+and flipped back for reporting.
+
+Memory: the forward pass keeps each frame's covariance, ``T x N x N`` float64 (N states): 0.6 GB for 20 s of
+``fullbody`` at 60 Hz. :func:`run_smoother` refuses a trial that would need more than ``MAX_BYTES``.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from typing import Callable
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from threadpoolctl import threadpool_limits
+
+from ..model.body import Body
+from ..model.spec import SpecError
+from ..sensors.base import Sensor
+from .filter import FilterOutput, FrameTrace, _Frame, ball_blocks, build_layout, initial_state, report, \
+    residual_groups, run_filter
+from .layout import StateLayout
+from .options import EstimationOptions
+from .process import beta_drift_rate, jerk_variances, predict, predict_rows
+from .reparam import flip, reparameterise, rotation_blocks
+
+MAX_BYTES = 8e9
+"""the most memory the forward pass's covariances may take (bytes)"""
+
+Progress = Callable[[int, int], None]
+
+
+def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, readings: list[np.ndarray],
+                 options: EstimationOptions = EstimationOptions(), progress: Progress | None = None,
+                 layout: StateLayout | None = None) -> FilterOutput:
+    time = np.asarray(time, dtype=float)
+    T = len(time)
+    with threadpool_limits(1):
+        layout = layout or build_layout(body, sensors, options)
+        N = layout.size
+        need = float(T) * N * N * 8
+        if need > MAX_BYTES:
+            raise SpecError(f"--method smoother: {T} frames of {N} states need {need / 1e9:.1f} GB for the "
+                            f"covariances (the limit is {MAX_BYTES / 1e9:.0f} GB); use --method filter or a shorter "
+                            "trial")
+        passes = options.smoother_passes
+        total = T * (2 + 2 * passes)  # the filter, up to `passes` forward and backward passes, the residuals
+        done = [0]
+
+        def tick(k: int = 1) -> None:
+            done[0] += k
+            if progress is not None:
+                progress(min(done[0], total), total)
+
+        trace: list[FrameTrace] = []
+        flt = run_filter(body, sensors, time, readings, options, (lambda d, t: tick()) if progress else None,
+                         layout, trace)
+        t_start = _time.perf_counter()
+        rblocks = rotation_blocks(layout)
+        nominal, parity = _unwrap(layout, trace, rblocks)
+        frames = [_Frame(layout, [(i, readings[i][k]) for i in tr.used], tr.use_params)
+                  for k, tr in enumerate(trace)]
+        ctx = _Context(layout, time, trace, frames, options)
+        changes: list[float] = []
+        for _ in range(passes):
+            fwd = ctx.forward(nominal, tick)
+            smoothed, change = ctx.backward(fwd, nominal, tick, out=None)
+            del fwd  # T x N x N: never two at once
+            changes.append(change)
+            nominal = smoothed
+            if change < options.step_tolerance:
+                break
+        # the reported estimate: one more forward-backward pass at the converged trajectory gives its
+        # covariance (and, were it to move, a last Gauss-Newton step)
+        fwd = ctx.forward(nominal, tick)
+        names = tuple(layout.kinematic_names()) + layout.params.names
+        mean = np.empty((T, len(names)))
+        std = np.empty((T, len(names)))
+        balls = ball_blocks(body)
+        ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
+        out = (mean, std, balls, ball_cov, rblocks)
+        smoothed, change = ctx.backward(fwd, nominal, tick, out=out)
+        changes.append(change)
+        res_sq, res_n = ctx.residuals(smoothed)
+        if progress is not None:
+            progress(total, total)
+        seconds = flt.seconds + _time.perf_counter() - t_start
+    warnings = list(flt.warnings)
+    if changes[-1] >= options.step_tolerance:
+        warnings.append(f"smoother: the trajectory still moved by {changes[-1]:.2g} posterior stds in its last "
+                        f"pass ({len(changes)} passes); raise smoother_passes or check the model")
+    events = tuple(flt.events) + ({"event": "smoother", "passes": len(changes),
+                                   "max_change_per_pass": [float(c) for c in changes]},)
+    status = tuple("SMOOTHED" if fr.m else "NO_READINGS" for fr in frames)
+    return FilterOutput(time, names, mean, std, layout, np.full(T, len(changes)), status, fwd.nis, fwd.dof,
+                        res_sq, res_n, fwd.innovation_sq, flt.started_frame, seconds, ball_cov,
+                        tuple(warnings), events, dict(flt.rejected))
+
+
+# --------------------------------------------------------------------------------------------- internals
+
+
+def _block_flip(layout: StateLayout, X: np.ndarray, idx: np.ndarray, axis2: bool) -> np.ndarray:
+    """``X`` with one rotation block (and its rates) mapped by the Grassia flip."""
+    n = layout.n
+    X = X.copy()
+    if axis2:
+        pad = lambda v: np.concatenate([[0.0], v])  # noqa: E731
+        f = flip(pad(X[idx]), pad(X[idx + n]), pad(X[idx + 2 * n]))
+        X[idx], X[idx + n], X[idx + 2 * n] = f[1:3], f[4:6], f[7:9]
+    else:
+        f = flip(X[idx], X[idx + n], X[idx + 2 * n])
+        X[idx], X[idx + n], X[idx + 2 * n] = f[0:3], f[3:6], f[6:9]
+    return X
+
+
+def _unwrap(layout: StateLayout, trace: list[FrameTrace], rblocks) -> tuple[np.ndarray, np.ndarray]:
+    """The filter's trajectory with its flips undone (continuous rotation vectors), and the flip parity of each
+    frame and block. Refuses rotations that come near the exponential map's singularity at 2π."""
+    T = len(trace)
+    nominal = np.stack([tr.X for tr in trace])
+    parity = np.zeros((T, len(rblocks)), bool)
+    odd = np.zeros(len(rblocks), bool)
+    for k, tr in enumerate(trace):
+        for b, (name, idx, axis2) in enumerate(rblocks):
+            if odd[b]:
+                nominal[k] = _block_flip(layout, nominal[k], idx, axis2)
+            if name in tr.flipped:
+                odd[b] = not odd[b]
+        parity[k] = odd
+    for b, (name, idx, _) in enumerate(rblocks):
+        mag = np.linalg.norm(nominal[:, idx], axis=1)
+        if mag.size and mag.max() > 1.8 * np.pi:
+            k = int(np.argmax(mag))
+            raise SpecError(f"--method smoother: {name} turns by {mag[k]:.2f} rad (frame {k}) from its reference "
+                            "orientation, too close to a full turn for the smoother's continuous rotation vectors; "
+                            "use --method filter")
+    return nominal, parity
+
+
+class _Forward:
+    """What the forward pass keeps per frame."""
+
+    def __init__(self, T: int, N: int, g: int):
+        self.X = np.empty((T, N))  # filtered means
+        self.P = np.empty((T, N, N))  # filtered covariances
+        self.Xp = np.empty((T, N))  # predicted means
+        self.D = np.empty((T, N, g))  # filtered sensitivities to the held combinations
+        self.nis = np.zeros(T)
+        self.dof = np.zeros(T, int)
+        self.innovation_sq: dict[str, float] = {}
+
+
+class _Context:
+    def __init__(self, layout: StateLayout, time: np.ndarray, trace: list[FrameTrace], frames: list[_Frame],
+                 options: EstimationOptions):
+        self.layout, self.time, self.trace, self.frames, self.options = layout, time, trace, frames, options
+        self.jerk_var = jerk_variances(layout, options.jerk_std)
+        self.beta_rate = beta_drift_rate(layout)
+        self.X0, self.P0 = initial_state(layout, options)
+        self.groups = [residual_groups(s) for s in layout.sensors]
+
+    # the transition into frame k: X_k = A X_{k-1} + w (or, at a re-initialisation, the kinematic prior)
+    def _predict(self, k: int, X: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dt = self.time[k] - self.time[k - 1]
+        Xp, Pp = predict(self.layout, X, P, dt, self.jerk_var, self.beta_rate if self.trace[k - 1].use_params
+                         else None)
+        if self.trace[k].reset:
+            Xp, Pp = self._reset(Xp, Pp)
+        return Xp, Pp
+
+    def _reset(self, X: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m = 3 * self.layout.n
+        X, P = X.copy(), P.copy()
+        X[:m] = self.X0[:m]
+        P[:m, :] = 0.0
+        P[:, :m] = 0.0
+        P[:m, :m] = self.P0[:m, :m]
+        return X, P
+
+    def _A_rows(self, k: int, M: np.ndarray) -> np.ndarray:
+        """``A_k M`` for the transition into frame ``k`` (kinematic rows zero at a re-initialisation)."""
+        out = predict_rows(self.layout, M, self.time[k] - self.time[k - 1])
+        if self.trace[k].reset:
+            out[: 3 * self.layout.n] = 0.0
+        return out
+
+    def forward(self, nominal: np.ndarray, tick) -> _Forward:
+        L, T = self.layout, len(self.time)
+        g = L.G.shape[1]
+        fw = _Forward(T, L.size, g)
+        inn = {key: 0.0 for gr in self.groups for key, _ in gr}
+        X, P = self.X0.copy(), self.P0.copy()
+        D = np.zeros((L.size, g))
+        for k in range(T):
+            if k > 0:
+                X, P = self._predict(k, X, P)
+                D = self._A_rows(k, D)
+            fw.Xp[k] = X
+            frame = self.frames[k]
+            if frame.m:
+                xn = nominal[k]
+                r, H = frame.measure(xn)
+                nu = r - H @ (X - xn)  # the innovation of the readings linearised at the trajectory
+                HP = H @ P
+                S = HP @ H.T + np.eye(frame.m)
+                Lc = np.linalg.cholesky(S)
+                w = solve_triangular(Lc, nu, lower=True)
+                B = solve_triangular(Lc, HP, lower=True)
+                X = X + B.T @ w
+                P = P - B.T @ B
+                P = (P + P.T) / 2
+                if g and frame.use_params:
+                    D = D - B.T @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
+                fw.nis[k], fw.dof[k] = float(w @ w), frame.m
+                Sd = np.diag(S)
+                for i, rows in frame.rows:
+                    for key, part in self.groups[i]:
+                        sub = np.arange(rows.start, rows.stop)[part]
+                        inn[key] += float(np.sum(nu[sub] ** 2 / Sd[sub]))
+            fw.X[k], fw.P[k], fw.D[k] = X, P, D
+            tick()
+        fw.innovation_sq = inn
+        return fw
+
+    def backward(self, fw: _Forward, nominal: np.ndarray, tick, out) -> tuple[np.ndarray, float]:
+        """The RTS pass: smoothed means (and, with ``out``, the reported values, stds and ball covariances);
+        returns them and the largest move from ``nominal`` in posterior stds."""
+        L, T = self.layout, len(self.time)
+        xs = np.empty_like(fw.X)
+        xs[-1], Ps, Ds = fw.X[-1], fw.P[-1], fw.D[-1]
+        change = _move(xs[-1], nominal[-1], Ps)
+        if out is not None:
+            self._report(T - 1, xs[-1], Ps, Ds, out)
+        tick()
+        for k in range(T - 2, -1, -1):
+            Pk = fw.P[k]
+            AP = self._A_rows(k + 1, Pk)  # A P_k|k
+            _, Pp = self._predict(k + 1, fw.X[k], Pk)
+            try:
+                C = cho_solve(cho_factor(Pp, lower=True), AP).T  # P_k|k Aᵀ P̃⁻¹
+            except np.linalg.LinAlgError:
+                C = np.linalg.lstsq(Pp, AP, rcond=None)[0].T
+            xs[k] = fw.X[k] + C @ (xs[k + 1] - fw.Xp[k + 1])
+            Ps = Pk + C @ (Ps - Pp) @ C.T
+            Ps = (Ps + Ps.T) / 2
+            Ds = fw.D[k] + C @ (Ds - self._A_rows(k + 1, fw.D[k]))
+            change = max(change, _move(xs[k], nominal[k], Ps))
+            if out is not None:
+                self._report(k, xs[k], Ps, Ds, out)
+            tick()
+        return xs, change
+
+    def _report(self, k: int, X: np.ndarray, P: np.ndarray, D: np.ndarray, out) -> None:
+        mean, std, balls, ball_cov, rblocks = out
+        X, P, D, _ = reparameterise(self.layout, X, P, D, rblocks)  # |r| <= π, as the filter reports
+        report(self.layout, X, P, D, mean[k], std[k], balls, ball_cov, k)
+
+    def residuals(self, xs: np.ndarray) -> tuple[dict[str, float], dict[str, int]]:
+        """Sums of squared residuals (reading units) per sensor at the smoothed trajectory."""
+        res_sq = {key: 0.0 for gr in self.groups for key, _ in gr}
+        res_n = {key: 0 for gr in self.groups for key, _ in gr}
+        for k, frame in enumerate(self.frames):
+            if not frame.m:
+                continue
+            r, _ = frame.measure(xs[k])
+            for i, rows in frame.rows:
+                s = self.layout.sensors[i]
+                for key, part in self.groups[i]:
+                    sub = np.arange(rows.start, rows.stop)[part]
+                    res_sq[key] += float(np.sum((r[sub] * s.noise[part]) ** 2))
+                    res_n[key] += len(sub)
+        return res_sq, res_n
+
+
+def _move(x: np.ndarray, x0: np.ndarray, P: np.ndarray) -> float:
+    """The largest ``|x − x0|`` in units of ``P``'s standard deviations."""
+    sd = np.sqrt(np.maximum(np.diag(P), 1e-300))
+    return float(np.max(np.abs(x - x0) / sd)) if x.size else 0.0
