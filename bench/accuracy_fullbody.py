@@ -1,7 +1,7 @@
 """Accuracy and consistency of the filter on the built-in fullbody model from markers only (simulated).
 
     python bench/accuracy_fullbody.py [--duration 20] [--rate 60] [--seed 1] [--no-miscalibration] [--model fullbody]
-                                       [--method filter|smoother]
+                                       [--method filter|smoother] [--held-at-truth]
 
 Prints, per rotational coordinate, the RMSE over the second half (deg) and error/std, the marker-placement
 error of the prior and of the final estimate, and the parameters whose error/std exceeds 2. This is the
@@ -26,12 +26,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-miscalibration", action="store_true")
     ap.add_argument("--method", default="filter", choices=("filter", "smoother"))
+    ap.add_argument("--held-at-truth", action="store_true",
+                    help="set the combinations no data can determine (held at their prior) to their true values: "
+                         "what is left is the estimator's own error")
     ap.add_argument("--model", default="fullbody", help="built-in name or TOML (a variant of fullbody)")
     a = ap.parse_args()
     model = load_model(a.model)
     sim = simulate(model, SimOptions(duration=a.duration, rate=a.rate, seed=a.seed,
                                      miscalibrate=not a.no_miscalibration))
-    res = estimate(model, sim.recording, method=a.method)
+    if a.held_at_truth:
+        res = _held_at_truth(model, sim, a.method)
+    else:
+        res = estimate(model, sim.recording, method=a.method)
     truth = lambda n: sim.truth[:, sim.truth_columns.index(n)]  # noqa: E731
     late = sim.time >= sim.time[-1] / 2
     body = model.body
@@ -53,6 +59,29 @@ def main() -> None:
     z = {n: float(np.sqrt(np.mean(((res.value(n) - truth(n)) / res.std(n))[late] ** 2))) for n in names}
     over = {n: round(v, 1) for n, v in sorted(z.items(), key=lambda kv: -kv[1]) if v > 2}
     print(f"parameters with error/std > 2: {len(over)} of {len(names)}: {over}")
+
+
+def _held_at_truth(model, sim, method):
+    """Estimate with the prior means moved so that every held combination (layout.G) equals the truth's."""
+    from dataclasses import replace
+
+    from kinefuse.api import Result
+    from kinefuse.estimation.filter import build_layout, run_filter
+    from kinefuse.estimation.options import EstimationOptions
+    from kinefuse.estimation.smoother import run_smoother
+    from kinefuse.io.bind import bind
+
+    opts = EstimationOptions()
+    layout = build_layout(model.body, model.sensors, opts)
+    pi = layout.params
+    true0 = np.array([sim.truth[0, sim.truth_columns.index(n)] for n in pi.names])
+    w = (true0 - pi.mean) / pi.std
+    alpha = np.linalg.lstsq(layout.G, w, rcond=None)[0] if layout.G.shape[1] else np.zeros(0)
+    layout = replace(layout, params=replace(pi, mean=pi.mean + pi.std * (layout.G @ alpha)))
+    print(f"held combinations moved to the truth: {len(alpha)} (|alpha| = {np.linalg.norm(alpha):.2f} prior stds)")
+    run = run_smoother if method == "smoother" else run_filter
+    out = run(model.body, model.sensors, sim.recording.time, bind(model, sim.recording), opts, layout=layout)
+    return Result(model, out, method)
 
 
 if __name__ == "__main__":
