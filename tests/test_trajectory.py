@@ -114,3 +114,33 @@ def test_bad_arguments(body, kwargs):
     args = dict(duration=1.0, rate=10.0, n_waves=4) | kwargs
     with pytest.raises(SpecError):
         smooth_trajectory(body, args["duration"], args["rate"], np.random.default_rng(0), args["n_waves"])
+
+
+# ------------------------------------------------------------------------ white-jerk random trajectories
+
+
+def test_random_trajectory_has_the_stated_statistics(body):
+    """Over 400 s: each coordinate's mean and std are the range's centre and a sixth of its width; the
+    acceleration's increments have the variance of white jerk (σ² dt, less the pole's damping); the rates are
+    the derivatives of the coordinates (the sampled process is exact, not differentiated numerically)."""
+    from kinefuse.sim.trajectory import random_trajectory
+
+    rate, sigma = 200.0, 50.0
+    t, q, qd, qdd = random_trajectory(body, 400.0, rate, np.random.default_rng(1), sigma)
+    r = coordinate_ranges(body)
+    target = (r[:, 1] - r[:, 0]) / 6
+    np.testing.assert_allclose(q.std(0) / target, 1.0, atol=0.15)
+    np.testing.assert_allclose((q.mean(0) - r.mean(1)) / target, 0.0, atol=0.3)
+    dt = 1 / rate
+    ratio = np.var(np.diff(qdd, axis=0), 0) / (sigma**2 * dt)
+    assert np.all((ratio > 0.75) & (ratio < 1.1)), ratio
+    # q(t+dt) - q(t) = ∫ qd: the trapezoid of qd with the qdd correction is exact to O(dt^3 jerk)
+    dq = np.diff(q, axis=0)
+    trap = dt * (qd[1:] + qd[:-1]) / 2 - dt**2 * (qdd[1:] - qdd[:-1]) / 12
+    assert np.max(np.abs(dq - trap) / q.std(0)) < 1e-3
+    a, b = random_trajectory(body, 2.0, 50.0, np.random.default_rng(7)), random_trajectory(
+        body, 2.0, 50.0, np.random.default_rng(7))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(SpecError, match="jerk_std must be positive"):
+        random_trajectory(body, 1.0, 10.0, np.random.default_rng(0), 0.0)

@@ -49,6 +49,8 @@ def simulate(
     swaps: int = typer.Option(0, help="number of marker label swaps"),
     swap_duration: float = typer.Option(0.3, help="length of each label swap (s)"),
     miscalibrate: bool = typer.Option(True, help="draw the true calibration from the priors"),
+    motion: str = typer.Option("smooth", help="smooth (sums of sinusoids in each range) | random (white jerk, "
+                                              "as the estimator's process model)"),
 ) -> None:
     """Simulate a recording: writes recording.csv, truth.csv, model_true.toml (and simulation.json)."""
     from .sensors import load_model
@@ -59,7 +61,7 @@ def simulate(
         m = load_model(model)
         sliding = tuple(x.strip() for x in slide_sensors.split(",") if x.strip()) if slide_sensors else None
         opts = SimOptions(duration, rate, seed, miscalibrate, slide, sliding, sta, dropout, gaps, gap_duration,
-                          swaps, swap_duration)
+                          swaps, swap_duration, motion)
         sim = run(m, opts)
         written = write_simulation(sim, out)
     except SpecError as e:

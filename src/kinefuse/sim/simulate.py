@@ -25,7 +25,7 @@ from ..model.kinematics import forward
 from ..model.spec import SpecError
 from ..sensors.registry import Model, build_model
 from ..model.spec import parse_spec
-from .trajectory import smooth_trajectory
+from .trajectory import random_trajectory, smooth_trajectory
 
 
 @dataclass(frozen=True)
@@ -57,18 +57,27 @@ class SimOptions:
     """number of marker label swaps (two markers' readings exchanged for ``swap_duration``)"""
     swap_duration: float = 0.3
     """s"""
+    motion: str = "smooth"
+    """``smooth``: sums of sinusoids inside each coordinate's range (:func:`.trajectory.smooth_trajectory`);
+    ``random``: white jerk as the estimator's process model assumes, kept near the range's centre
+    (:func:`.trajectory.random_trajectory`), for checking error bars on the estimator's own footing"""
+    jerk_std: float = 100.0
+    """``random`` motion: white-jerk intensity (rad/s³/√Hz, m/s³/√Hz); a segment's ``jerk_std`` overrides it,
+    as in the estimator"""
 
     def __post_init__(self) -> None:
         checks = [
             ("duration", self.duration > 0), ("rate", self.rate > 0), ("slide", self.slide >= 0),
             ("sta", self.sta >= 0), ("dropout", 0 <= self.dropout < 1), ("gaps", self.gaps >= 0),
             ("gap_duration", self.gap_duration > 0), ("swaps", self.swaps >= 0),
-            ("swap_duration", self.swap_duration > 0),
+            ("swap_duration", self.swap_duration > 0), ("jerk_std", self.jerk_std > 0),
         ]
         for name, ok in checks:
             value = getattr(self, name)
             if not ok or not np.isfinite(value):
                 raise SpecError(f"simulation option {name}: invalid value {value!r}")
+        if self.motion not in ("smooth", "random"):
+            raise SpecError(f"simulation option motion: must be smooth or random, got {self.motion!r}")
         if round(self.duration * self.rate) < 2:
             raise SpecError("simulation options: duration * rate must give at least 2 frames")
 
@@ -116,7 +125,14 @@ def _true_raw(model: Model, offsets: np.ndarray, params0: dict[str, np.ndarray])
 def simulate(model: Model, options: SimOptions = SimOptions()) -> Simulation:
     body = model.body
     rng = np.random.default_rng(options.seed)
-    t, q, qd, qdd = smooth_trajectory(body, options.duration, options.rate, rng)
+    if options.motion == "random":
+        jerk = np.full(body.ncoords, options.jerk_std)
+        for k, seg in enumerate(body.segments):
+            if seg.jerk_std is not None:
+                jerk[body.coord_slice(k)] = seg.jerk_std
+        t, q, qd, qdd = random_trajectory(body, options.duration, options.rate, rng, jerk)
+    else:
+        t, q, qd, qdd = smooth_trajectory(body, options.duration, options.rate, rng)
     T, duration = len(t), t[-1] if len(t) > 1 else options.duration
 
     # true calibration

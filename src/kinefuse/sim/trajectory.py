@@ -23,7 +23,7 @@ import numpy as np
 from kinefuse.model.body import Body
 from kinefuse.model.spec import SpecError
 
-__all__ = ["DEFAULT_HALF_WIDTH", "coordinate_ranges", "smooth_trajectory"]
+__all__ = ["DEFAULT_HALF_WIDTH", "coordinate_ranges", "random_trajectory", "smooth_trajectory"]
 
 #: Half-width of a coordinate's range around ``segment.initial`` when the segment has no ``range``
 #: (rad; ``"free_translation"`` in m).
@@ -124,3 +124,60 @@ def smooth_trajectory(
         qd += (amp[:, k] * omega[:, k]) * c
         qdd -= (amp[:, k] * omega[:, k] ** 2) * s
     return t, q, qd, qdd
+
+
+def random_trajectory(
+    body: Body,
+    duration: float,
+    rate: float,
+    rng: np.random.Generator,
+    jerk_std: float | np.ndarray = 100.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A random trajectory whose jerk is white noise, as the estimator's process model assumes.
+
+    Each coordinate is a stationary Gaussian process: ``(d/dt + ω)³ (q − c) = w``, ``w`` white jerk of
+    intensity ``jerk_std²`` (rad²/s⁵ or m²/s⁵ per Hz; a scalar or one per coordinate), ``c`` the centre of the
+    coordinate's range. Above ``ω`` it moves as the estimator's triple integrator driven by white jerk (so the
+    estimator's error bars can be checked against the truth on the same footing as its model); the triple pole
+    at ``-ω`` keeps it near the centre, with ``ω`` chosen so that the coordinate's std is a third of the
+    range's half-width: ``Var q = jerk_std² · 3 / (16 ω⁵)``. Sampled exactly (matrix exponential and Van Loan's
+    integral), starting from the stationary distribution. Same returns as :func:`smooth_trajectory`; ``q``
+    may leave the range (about 0.3 % of the time).
+    """
+    from scipy.linalg import expm, solve_continuous_lyapunov
+
+    duration, rate = float(duration), float(rate)
+    if not np.isfinite(duration) or duration <= 0 or not np.isfinite(rate) or rate <= 0:
+        raise SpecError(f"random_trajectory: duration and rate must be positive, got {duration!r}, {rate!r}")
+    nframes = round(duration * rate)
+    if nframes < 1:
+        raise SpecError(f"random_trajectory: duration {duration} s at {rate} Hz gives no frames")
+    n = body.ncoords
+    sj = np.broadcast_to(np.asarray(jerk_std, dtype=float), (n,))
+    if np.any(~np.isfinite(sj)) or np.any(sj <= 0):
+        raise SpecError(f"random_trajectory: jerk_std must be positive, got {jerk_std!r}")
+    ranges = coordinate_ranges(body)
+    centre = ranges.mean(axis=1)
+    sd = (ranges[:, 1] - ranges[:, 0]) / 6.0
+    omega = (3.0 * sj**2 / (16.0 * sd**2)) ** 0.2
+    dt = 1.0 / rate
+    t = np.arange(nframes) / rate
+    out = np.empty((nframes, n, 3))
+    for i in range(n):
+        w = omega[i]
+        F = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-(w**3), -3 * w**2, -3 * w]])
+        BBt = np.zeros((3, 3))
+        BBt[2, 2] = sj[i] ** 2
+        # Van Loan: exp([[-F, BBᵀ], [0, Fᵀ]] dt) gives Ad = exp(F dt) and Qd = Ad · (upper-right block)
+        M = expm(np.block([[-F, BBt], [np.zeros((3, 3)), F.T]]) * dt)
+        Ad = M[3:, 3:].T
+        Qd = Ad @ M[:3, 3:]
+        Lq = np.linalg.cholesky((Qd + Qd.T) / 2 + 1e-300 * np.eye(3))
+        P0 = solve_continuous_lyapunov(F, -BBt)
+        z = np.linalg.cholesky((P0 + P0.T) / 2) @ rng.normal(size=3)
+        e = rng.normal(size=(nframes, 3))
+        for k in range(nframes):
+            if k:
+                z = Ad @ z + Lq @ e[k]
+            out[k, i] = z
+    return t, centre + out[:, :, 0], out[:, :, 1].copy(), out[:, :, 2].copy()
