@@ -17,9 +17,10 @@ from typing import Literal
 import numpy as np
 
 from . import rotations as rot
+from .functions import Function
 
-JointType = Literal["free", "ball", "euler", "axis2", "hinge", "fixed"]
-JOINT_TYPES: tuple[str, ...] = ("free", "ball", "euler", "axis2", "hinge", "fixed")
+JointType = Literal["free", "ball", "euler", "axis2", "hinge", "fixed", "custom"]
+JOINT_TYPES: tuple[str, ...] = ("free", "ball", "euler", "axis2", "hinge", "fixed", "custom")
 
 DEFAULT_COORDS: dict[str, tuple[str, ...]] = {
     "free": ("tx", "ty", "tz", "rx", "ry", "rz"),
@@ -32,23 +33,68 @@ _AXIS = {"x": 0, "y": 1, "z": 2}
 
 
 @dataclass(frozen=True)
+class Drive:
+    """One axis of a ``custom`` joint: a rotation about, or a translation along, ``axis`` (unit, joint frame) by
+    ``function(θ[coord])`` (rad or m)."""
+
+    kind: Literal["rotation", "translation"]
+    axis: tuple[float, float, float]
+    coord: int  # index into the joint's coordinates
+    function: Function
+
+
+@dataclass(frozen=True)
 class Joint:
     """A joint type with its coordinate names.
 
     ``sequence``: euler only, 1 to 3 letters of ``xyz`` (intrinsic: ``"zxy"`` is ``Rz(a) Rx(b) Ry(c)``).
     ``axis``: hinge only, unit vector in the joint frame.
+    ``drives``: custom only (OpenSim's CustomJoint): rotations applied in order, each about its axis in the frame
+    the earlier ones turned (intrinsic, as the euler joint), by a function of one coordinate; translations
+    along axes of the joint frame, summed, each a function of one coordinate, applied before the rotations
+    (the child's origin moves; the rotations turn about it).
     """
 
     type: JointType
     coords: tuple[str, ...]
     sequence: str = ""
     axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    drives: tuple[Drive, ...] = ()
     translational: tuple[bool, ...] = field(init=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(
-            self, "translational", tuple(self.type == "free" and i < 3 for i in range(len(self.coords)))
-        )
+        if self.type == "custom":
+            rot_c = {d.coord for d in self.drives if d.kind == "rotation"}
+            tr_c = {d.coord for d in self.drives if d.kind == "translation"}
+            flags = tuple(i in tr_c and i not in rot_c for i in range(len(self.coords)))
+        else:
+            flags = tuple(self.type == "free" and i < 3 for i in range(len(self.coords)))
+        object.__setattr__(self, "translational", flags)
+
+    @property
+    def has_translation(self) -> bool:
+        """Whether the joint moves the child's origin (free translations, custom translation drives)."""
+        return self.type == "free" or any(d.kind == "translation" for d in self.drives)
+
+    def translation_jet(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Custom joints: the translation ``t(θ)`` (..., 3) in the joint frame and ``T = ∂t/∂θ`` (..., 3, nc)
+        with its two time derivatives along ``θ(t)``: ``ṫ = T θ'``, ``ẗ = T θ'' + T' θ'``."""
+        shape = q.shape[:-1]
+        n = self.ncoords
+        t = np.zeros(shape + (3,))
+        T, Td, Tdd = (np.zeros(shape + (3, n)) for _ in range(3))
+        for d in self.drives:
+            if d.kind != "translation":
+                continue
+            b = np.asarray(d.axis)
+            x, xd, xdd = q[..., d.coord], qd[..., d.coord], qdd[..., d.coord]
+            f0, f1, f2, f3 = (d.function(x, o) for o in range(4))
+            t = t + f0[..., None] * b
+            T[..., :, d.coord] += f1[..., None] * b
+            Td[..., :, d.coord] += (f2 * xd)[..., None] * b
+            Tdd[..., :, d.coord] += (f3 * xd * xd + f2 * xdd)[..., None] * b
+        return t, T, Td, Tdd
 
     @property
     def ncoords(self) -> int:
@@ -88,6 +134,8 @@ class Joint:
                 z = np.zeros(shape + (3, 3))
                 S0, S1, S2 = (np.concatenate([z, s], -1) for s in (S0, S1, S2))
             return J, S0, S1, S2
+        if self.type == "custom":
+            return self._custom_jet(q, qd, qdd)
         # euler: a chain of elementary rotations; axis i is fixed in the frame after axes < i, which turns
         # with angular velocity w (and acceleration dw) in the joint frame.
         J = np.broadcast_to(np.eye(3), shape + (3, 3))
@@ -104,6 +152,36 @@ class Joint:
             dw = dw + s * qdd[..., i : i + 1] + sd * qd[..., i : i + 1]
             w = w + s * qd[..., i : i + 1]
             J = J @ rot.elementary(_AXIS[letter], q[..., i])
+        return J, S, Sd, Sdd
+
+    def _custom_jet(self, q, qd, qdd):
+        """The euler recursion with arbitrary axes and angles ``φ_i = f_i(θ_c)``; the motion axis of coordinate
+        ``c`` is ``S_c = Σ_{i: c_i = c} f_i'(θ_c) s_i`` (``s_i`` the i-th axis in the joint frame)."""
+        shape = q.shape[:-1]
+        n = self.ncoords
+        J = np.broadcast_to(np.eye(3), shape + (3, 3))
+        w = np.zeros(shape + (3,))
+        dw = np.zeros(shape + (3,))
+        S, Sd, Sdd = (np.zeros(shape + (3, n)) for _ in range(3))
+        for d in self.drives:
+            if d.kind != "rotation":
+                continue
+            a = np.asarray(d.axis)
+            x, xd, xdd = q[..., d.coord], qd[..., d.coord], qdd[..., d.coord]
+            f0, f1, f2, f3 = (d.function(x, o) for o in range(4))
+            phid = f1 * xd
+            phidd = f2 * xd * xd + f1 * xdd
+            s = J @ a
+            sd = rot.cross(w, s)
+            sdd = rot.cross(dw, s) + rot.cross(w, sd)
+            c = d.coord
+            S[..., :, c] += f1[..., None] * s
+            Sd[..., :, c] += (f2 * xd)[..., None] * s + f1[..., None] * sd
+            Sdd[..., :, c] += ((f3 * xd * xd + f2 * xdd)[..., None] * s + (2 * f2 * xd)[..., None] * sd
+                               + f1[..., None] * sdd)
+            dw = dw + s * phidd[..., None] + sd * phid[..., None]
+            w = w + s * phid[..., None]
+            J = J @ rot.exp(f0[..., None] * a)
         return J, S, Sd, Sdd
 
     def rotation(self, q: np.ndarray) -> np.ndarray:

@@ -3,7 +3,8 @@
 ``forward(body, q, qd, qdd, offsets)`` works on one frame (``q`` of shape ``(n,)``) or on many (``(T, n)``,
 time on axis 0), with the same code. For each segment ``k`` with parent ``l`` (world quantities):
 
-- ``R_k = R_l F_k J_k(θ_k)``, ``p_k = p_l + R_l (o_k + t_k)``  (``t_k``: free-joint translation, else 0)
+- ``R_k = R_l F_k J_k(θ_k)``, ``p_k = p_l + R_l (o_k + t_k)``  (``t_k``: free-joint translation, else 0;
+  a custom joint's translation ``t(θ)`` is along its joint frame: ``p_k = p_l + R_l o_k + R_l F_k t(θ)``)
 - ``ω_k = ω_l + R_P S_k θ'_k`` with ``R_P = R_l F_k`` the joint frame, ``S_k`` the joint's motion axes
 - ``α_k = α_l + R_P (S_k θ''_k + S'_k θ'_k) + ω_l × (R_P S_k θ'_k)``
 - ``v_k = v_l + ω_l × d + R_l t'``, ``a_k = a_l + α_l × d + ω_l × (ω_l × d) + 2 ω_l × R_l t' + R_l t''``,
@@ -86,12 +87,19 @@ def forward(
         J, Sk, Sdk, Sddk = seg.joint.jet(qk, qdk, qddk)
         R[..., k, :, :] = RP @ J
         o = offsets[..., k, :]
+        custom_t = seg.joint.type != "free" and seg.joint.has_translation
         if seg.joint.type == "free":
             o = o + qk[..., :3]
             td_w, tdd_w = rot.matvec(Rl, qdk[..., :3]), rot.matvec(Rl, qddk[..., :3])
+        elif custom_t:
+            tq, Tq, Tdq, Tddq = seg.joint.translation_jet(qk, qdk, qddk)
+            td_w = rot.matvec(RP, np.einsum("...ij,...j->...i", Tq, qdk))
+            tdd_w = rot.matvec(RP, np.einsum("...ij,...j->...i", Tq, qddk) + np.einsum("...ij,...j->...i", Tdq, qdk))
         else:
             td_w = tdd_w = z3
         d = rot.matvec(Rl, np.broadcast_to(o, batch + (3,)))
+        if custom_t:
+            d = d + rot.matvec(RP, tq)
         p[..., k, :] = pl + d
         wl_d = rot.cross(wl, d)
         v[..., k, :] = vl + wl_d + td_w
@@ -118,6 +126,13 @@ def forward(
                 Udd = rot.cross(dwl_, U) + rot.cross(wl_, Ud)
                 tsl = slice(sl.start, sl.start + 3)
                 u[..., tsl, :], ud[..., tsl, :], udd[..., tsl, :] = U, Ud, Udd
+            elif custom_t:
+                U = np.swapaxes(RP @ Tq, -1, -2)  # (..., nc, 3)
+                Ud_rel = np.swapaxes(RP @ Tdq, -1, -2)
+                Ud = rot.cross(wl_, U) + Ud_rel
+                Udd = (rot.cross(dwl_, U) + rot.cross(wl_, rot.cross(wl_, U)) + 2 * rot.cross(wl_, Ud_rel)
+                       + np.swapaxes(RP @ Tddq, -1, -2))
+                u[..., sl, :], ud[..., sl, :], udd[..., sl, :] = U, Ud, Udd
     if columns:
         return Kinematics(R, p, v, a, w, dw, q, qd, qdd, h, hd, hdd, u, ud, udd)
     return Kinematics(R, p, v, a, w, dw, q, qd, qdd)
@@ -147,14 +162,21 @@ def _forward_one(body: Body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, off
         R[k] = RP @ J
         o = offsets[k]
         free = seg.joint.type == "free"
+        custom_t = not free and seg.joint.has_translation
         if free:
             o = o + qk[:3]
         d = Rl @ o
+        if custom_t:
+            tq, Tq, Tdq, Tddq = seg.joint.translation_jet(qk, qdk, qddk)
+            d = d + RP @ tq
         p[k] = pl + d
         vk = vl + Wl @ d
         ak = al + Al @ d
-        if free:
-            td, tdd = Rl @ qdk[:3], Rl @ qddk[:3]
+        if free or custom_t:
+            if free:
+                td, tdd = Rl @ qdk[:3], Rl @ qddk[:3]
+            else:
+                td, tdd = RP @ (Tq @ qdk), RP @ (Tq @ qddk + Tdq @ qdk)
             vk = vk + td
             ak = ak + 2 * (Wl @ td) + tdd
         v[k], a[k] = vk, ak
@@ -176,6 +198,11 @@ def _forward_one(body: Body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, off
                 u[tsl] = Rl.T
                 ud[tsl] = (Wl @ Rl).T
                 udd[tsl] = (Al @ Rl).T
+            elif custom_t:
+                U, Ud_rel = RP @ Tq, RP @ Tdq
+                u[sl] = U.T
+                ud[sl] = (Wl @ U + Ud_rel).T
+                udd[sl] = (Al @ U + 2 * (Wl @ Ud_rel) + RP @ Tddq).T
     if columns:
         return Kinematics(R, p, v, a, w, dw, q, qd, qdd, h, hd, hdd, u, ud, udd)
     return Kinematics(R, p, v, a, w, dw, q, qd, qdd)

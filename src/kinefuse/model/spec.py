@@ -18,13 +18,14 @@ from typing import Any
 import numpy as np
 
 from .body import Body, Segment
-from .joints import DEFAULT_COORDS, JOINT_TYPES, Joint
+from . import functions as fn
+from .joints import DEFAULT_COORDS, JOINT_TYPES, Drive, Joint
 
 BUILTIN_MODELS = ("arm7", "fullbody")
 
 _SEGMENT_KEYS = {
     "name", "parent", "joint", "offset", "offset_std", "frame", "initial", "initial_std",
-    "sequence", "axis", "coords", "jerk_std", "range",
+    "sequence", "axis", "coords", "jerk_std", "range", "drives",
 }
 _MODEL_KEYS = {"name", "gravity", "magnetic_field", "description"}
 _TOP_KEYS = {"model", "segments", "sensors", "estimation"}
@@ -173,6 +174,10 @@ def _joint(w: _Where, t: dict) -> Joint:
     if jtype not in JOINT_TYPES:
         raise w.err("joint", f"unknown joint type {jtype!r} (one of {', '.join(JOINT_TYPES)})")
     sequence, axis = "", (0.0, 1.0, 0.0)
+    if jtype == "custom":
+        return _custom_joint(w, t)
+    if "drives" in t:
+        raise w.err("drives", f"only custom joints have drives (this is a {jtype} joint)")
     if jtype == "euler":
         sequence = t.get("sequence")
         if not isinstance(sequence, str) or not re.fullmatch(r"[xyz]{1,3}", sequence):
@@ -203,6 +208,90 @@ def _joint(w: _Where, t: dict) -> Joint:
     if len(set(coords)) != len(coords):
         raise w.err("coords", f"coordinate names repeat {list(coords)}; give distinct names with coords = [...]")
     return Joint(jtype, coords, sequence, axis)
+
+
+_FUNCTION_KEYS = {"constant": {"value"}, "linear": {"slope", "intercept"}, "spline": {"x", "y"},
+                  "piecewise_linear": {"x", "y"}, "polynomial": {"coefficients"}, "multiplier": {"scale", "function"}}
+
+
+def _function(w: _Where, key: str, t: Any) -> fn.Function:
+    """A drive's function table: ``{kind = "linear", slope = 1.0}`` etc. (see :mod:`.functions`)."""
+    if not isinstance(t, dict):
+        raise w.err(key, f"must be a table with a kind, got {t!r}")
+    kind = t.get("kind")
+    if kind not in _FUNCTION_KEYS:
+        raise w.err(f"{key}.kind", f"unknown function kind {kind!r} (one of {', '.join(_FUNCTION_KEYS)})")
+    extra = sorted(set(t) - _FUNCTION_KEYS[kind] - {"kind"})
+    if extra:
+        raise w.err(f"{key}.{extra[0]}", f"unknown field for a {kind} function", raw=False)
+    sub = _Where(w.source, f"{w.path}.{key}" if w.path else key)
+    if kind == "constant":
+        return fn.Constant(number(sub, t, "value"))
+    if kind == "linear":
+        return fn.Linear(number(sub, t, "slope", default=1.0), number(sub, t, "intercept", default=0.0))
+    if kind == "polynomial":
+        c = t.get("coefficients")
+        if not isinstance(c, list) or not c or not all(_real(x) for x in c):
+            raise sub.err("coefficients", f"must be a non-empty list of numbers, got {c!r}")
+        return fn.Polynomial(tuple(float(x) for x in c))
+    if kind == "multiplier":
+        return fn.Multiplier(number(sub, t, "scale"), _function(sub, "function", t.get("function")))
+    xs, ys = t.get("x"), t.get("y")
+    ok = (isinstance(xs, list) and isinstance(ys, list) and len(xs) == len(ys) >= 2
+          and all(_real(v) for v in xs + ys))
+    if not ok:
+        raise sub.err("x", f"x and y must be lists of the same length (at least 2) of numbers, got {xs!r}, {ys!r}")
+    if not all(b > a for a, b in zip(xs, xs[1:])):
+        raise sub.err("x", "must increase strictly")
+    xs_t, ys_t = tuple(float(v) for v in xs), tuple(float(v) for v in ys)
+    return fn.Spline(xs_t, ys_t) if kind == "spline" else fn.PiecewiseLinear(xs_t, ys_t)
+
+
+def _custom_joint(w: _Where, t: dict) -> Joint:
+    """``joint = "custom"``: ``coords`` and ``drives`` (OpenSim's CustomJoint; see :class:`.joints.Joint`)."""
+    for key in ("sequence", "axis"):
+        if key in t:
+            raise w.err(key, f"a custom joint has drives, not {'a sequence' if key == 'sequence' else 'an axis'}")
+    coords = t.get("coords")
+    if not isinstance(coords, list) or not coords:
+        raise w.err("coords", f"a custom joint must name its coordinates, got {coords!r}")
+    for i, c in enumerate(coords):
+        check_name(w, f"coords[{i}]", c)
+    if len(set(coords)) != len(coords):
+        raise w.err("coords", f"coordinate names repeat {list(coords)}")
+    drives_raw = t.get("drives")
+    if not isinstance(drives_raw, list) or not drives_raw:
+        raise w.err("drives", "a custom joint needs a list of drives (tables with kind, axis, coord)")
+    drives, used = [], set()
+    for i, d in enumerate(drives_raw):
+        key = f"drives[{i}]"
+        if not isinstance(d, dict):
+            raise w.err(key, f"must be a table, got {d!r}")
+        extra = sorted(set(d) - {"kind", "axis", "coord", "function"})
+        if extra:
+            raise w.err(f"{key}.{extra[0]}", "unknown field (a drive has kind, axis, coord, function)")
+        kind = d.get("kind")
+        if kind not in ("rotation", "translation"):
+            raise w.err(f"{key}.kind", f"must be rotation or translation, got {kind!r}")
+        sub = _Where(w.source, f"{w.path}.{key}" if w.path else key)
+        a = vector(sub, d, "axis", 3)
+        scale = float(np.max(np.abs(a)))
+        if scale == 0.0:
+            raise sub.err("axis", "must be a nonzero vector")
+        a = a / scale
+        a = a / np.linalg.norm(a)
+        c = d.get("coord")
+        if c not in coords:
+            raise sub.err("coord", f"must be one of the joint's coords {list(coords)}, got {c!r}")
+        used.add(c)
+        f = _function(sub, "function", d["function"]) if "function" in d else fn.Linear()
+        drives.append(Drive(kind, tuple(float(x) for x in a), coords.index(c), f))
+    if sum(d.kind == "rotation" for d in drives) > 3:
+        raise w.err("drives", "a custom joint has at most 3 rotation drives")
+    unused = [c for c in coords if c not in used]
+    if unused:
+        raise w.err("coords", f"coordinate(s) {', '.join(unused)} drive nothing")
+    return Joint("custom", tuple(coords), drives=tuple(drives))
 
 
 def _real(x: Any) -> bool:

@@ -34,6 +34,7 @@ DEFAULT_HALF_WIDTH: dict[str, float] = {
     "euler": 0.5,
     "axis2": 0.3,
     "hinge": 0.5,
+    "custom": 0.5,
 }
 
 #: The sum of a coordinate's amplitudes is drawn uniformly in ``[FILL_MIN, FILL_MAX] * half-width``.
@@ -56,7 +57,8 @@ def coordinate_ranges(body: Body) -> np.ndarray:
             continue
         jtype = seg.joint.type
         keys = [
-            ("free_translation" if trans else "free_rotation") if jtype == "free" else jtype
+            ("free_translation" if trans else "free_rotation") if jtype == "free"
+            else ("free_translation" if trans else jtype)
             for trans in seg.joint.translational
         ]
         h = np.array([DEFAULT_HALF_WIDTH[key] for key in keys])
