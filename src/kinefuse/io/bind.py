@@ -1,6 +1,7 @@
 """Bind a recording's columns to a model's sensors: one ``(T, dim)`` array per sensor, NaN where missing.
 
-Recordings: CSV (FORMATS.md), TRC and C3D marker files. Columns of a CSV must match the model's sensors
+Recordings: CSV (FORMATS.md), TRC and C3D marker files, OpenSense orientation ``.sto`` files and ``*.map.toml``
+mapping files (foreign CSV, Xsens and ``.sto`` exports). Columns of a CSV must match the model's sensors
 exactly; marker files are taken as labs write them: labels that match no sensor are listed and ignored, and
 marker sensors the files do not have are listed and have no readings (see :func:`bind`).
 """
@@ -24,15 +25,37 @@ def read_recording(path: str | Path, lab_axes: Sequence[str] | None = None) -> R
     file's lab axes into the model's (:func:`.markers.lab_rotation`); CSV recordings are in the model frame."""
     p = Path(path)
     suffix = p.suffix.lower()
+    if p.name.lower().endswith(".map.toml"):
+        from .mapping import read_mapping
+
+        return read_mapping(p)
     if suffix in ("", ".csv", ".txt"):
         return read_csv(p)
+    if suffix == ".sto":
+        return _orientation_sto(p)
     if suffix == ".trc":
         return read_trc(p, lab_axes)[0]
     if suffix == ".c3d":
         from .c3d import read_c3d
 
         return read_c3d(p, lab_axes)[0]
-    raise SpecError(f"{p}: unsupported recording format {suffix!r} (kinefuse reads .csv, .trc and .c3d)")
+    raise SpecError(f"{p}: unsupported recording format {suffix!r} (kinefuse reads .csv, .trc, .c3d, OpenSense "
+                    ".sto and *.map.toml mapping files)")
+
+
+def _orientation_sto(path: Path) -> Recording:
+    """An OpenSense orientation file (``DataType=Quaternion``): each column an IMU whose label is the sensor
+    name (``label_to_name``), read as ``<imu>.qw, .qx, .qy, .qz``. Other ``.sto`` files need a mapping file."""
+    from .markers import label_to_name
+    from .sto import read_sto
+
+    sto = read_sto(path)
+    if sto.values.ndim != 3 or sto.values.shape[2] != 4:
+        raise SpecError(f"{path}: not an orientation file (DataType=Quaternion); read other .sto files through a "
+                        "*.map.toml mapping")
+    names = [label_to_name(c) for c in sto.columns]
+    columns = [f"{n}.{c}" for n in names for c in ("qw", "qx", "qy", "qz")]
+    return Recording(sto.time, columns, sto.values.reshape(len(sto.time), -1), str(path))
 
 
 def read_recordings(paths: list[str | Path], lab_axes: Sequence[str] | None = None) -> Recording:
