@@ -108,7 +108,8 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
     events = tuple(flt.events) + ({"event": "smoother", "passes": len(changes),
                                    "max_change_per_pass": [float(c) for c in changes]},)
     status = tuple("SMOOTHED" if fr.m else "NO_READINGS" for fr in frames)
-    return FilterOutput(time, names, mean, std, layout, np.full(T, len(changes)), status, fwd.nis, fwd.dof,
+    # iterations: the filter's LM iterations per frame (the smoother's passes are in `events`)
+    return FilterOutput(time, names, mean, std, layout, flt.iterations, status, fwd.nis, fwd.dof,
                         res_sq, res_n, fwd.innovation_sq, flt.started_frame, seconds, ball_cov,
                         tuple(warnings), events, dict(flt.rejected))
 
