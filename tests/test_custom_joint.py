@@ -5,8 +5,9 @@ Checked: with slope-1 linear drives about x/y/z it is the euler joint exactly; w
 functions and coordinate-driven translations every kinematic quantity equals the finite-difference derivative
 of the positions and orientations along a trajectory, the Jacobian columns equal finite differences in the
 coordinates, the broadcast and single-frame paths agree, and every sensor type's analytic Jacobian matches
-finite differences on it; the functions' derivatives; the spec's errors; and a simulated knee with a sliding
-centre estimated end to end.
+finite differences on it (also with constant drives: fixed turns and shifts without a coordinate); the functions'
+derivatives (composites included) and the spline's OpenSim (FMM) end conditions; the spec's errors; and a simulated
+knee with a sliding centre estimated end to end.
 """
 
 from __future__ import annotations
@@ -40,9 +41,18 @@ SPEC = {"model": {"name": "leg"}, "segments": [
     {"name": "foot", "parent": "shank", "joint": "hinge", "offset": [0.0, 0.0, -0.42]}]}
 
 
-@pytest.fixture(scope="module")
-def body():
-    return parse_spec(SPEC).body
+# the knee with fixed parts (OpenSim's Constant transform axes, locked coordinates): a constant turn between the
+# driven rotations and a constant shift beside the driven translations
+KNEE_CONST = dict(KNEE, drives=KNEE["drives"][:1] + [
+    {"kind": "rotation", "axis": [0.2, -1.0, 0.4], "function": {"kind": "constant", "value": 0.35}}]
+    + KNEE["drives"][1:2] + KNEE["drives"][3:] + [
+    {"kind": "translation", "axis": [0.0, 1.0, 0.0], "function": {"kind": "constant", "value": -0.03}}])
+SPEC_CONST = dict(SPEC, segments=[SPEC["segments"][0], KNEE_CONST, SPEC["segments"][2]])
+
+
+@pytest.fixture(scope="module", params=["knee", "knee_with_constants"])
+def body(request):
+    return parse_spec(SPEC if request.param == "knee" else SPEC_CONST).body
 
 
 def _state(body, seed):
@@ -120,8 +130,9 @@ SENSORS = [
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_every_sensor_jacobian_matches_finite_differences_on_a_custom_joint(seed):
-    spec = dict(SPEC, model={"name": "leg", "magnetic_field": [0.2, 0.0, -0.4]}, sensors=SENSORS)
+@pytest.mark.parametrize("base", [SPEC, SPEC_CONST], ids=["knee", "knee_with_constants"])
+def test_every_sensor_jacobian_matches_finite_differences_on_a_custom_joint(seed, base):
+    spec = dict(base, model={"name": "leg", "magnetic_field": [0.2, 0.0, -0.4]}, sensors=SENSORS)
     model = load_model(spec)
     body = model.body
     q, qd, qdd = _state(body, seed)
@@ -134,7 +145,12 @@ def test_every_sensor_jacobian_matches_finite_differences_on_a_custom_joint(seed
     fn.Constant(0.3), fn.Linear(-1.5, 0.2), fn.Polynomial((0.3, -0.2, 1.0, 0.1)),
     fn.PiecewiseLinear((-1.0, 0.0, 2.0), (0.0, 1.0, -1.0)), fn.Spline(tuple(KNEE_X), (0.1, 0.05, 0.0, 0.02, 0.05, -0.1)),
     fn.Multiplier(2.0, fn.Spline((0.0, 1.0, 2.0), (0.0, 1.0, 0.0))),
-])
+    fn.Composite(fn.Polynomial((0.3, -0.2, 1.0, 0.1)), fn.Polynomial((0.1, 0.5, -0.2))),
+    fn.Composite(fn.Spline(tuple(KNEE_X), (0.1, 0.05, 0.0, 0.02, 0.05, -0.1)),
+                 fn.Multiplier(0.8, fn.Polynomial((0.2, 1.0, 0.1)))),
+    fn.Composite(fn.Polynomial((0.5, 0.0, -1.0, 0.0)), fn.Composite(fn.Linear(-0.7, 0.1), fn.Polynomial((0.3, 0.0, 0.2)))),
+], ids=["constant", "linear", "polynomial", "piecewise_linear", "spline", "multiplier", "composite_poly",
+        "composite_spline", "composite_nested"])
 def test_function_derivatives_are_finite_differences_of_the_values(f):
     x = np.linspace(-2.5, 2.5, 41) + 0.0123  # off the knots (piecewise functions have kinks there)
     h = 1e-5
@@ -143,12 +159,83 @@ def test_function_derivatives_are_finite_differences_of_the_values(f):
         np.testing.assert_allclose(f(x, order), fd, atol=2e-5 * max(1.0, float(np.abs(fd).max())))
 
 
-def test_spline_is_natural_and_continues_along_its_end_tangents():
-    f = fn.Spline((0.0, 1.0, 2.0, 3.0), (0.0, 2.0, 1.0, 3.0))
-    np.testing.assert_allclose(f(np.array([0.0, 1.0, 2.0, 3.0])), [0.0, 2.0, 1.0, 3.0], atol=1e-14)
-    np.testing.assert_allclose(f(np.array([0.0, 3.0]), 2), 0.0, atol=1e-12)
-    for xe, out in ((0.0, -0.7), (3.0, 3.9)):
-        assert f(out) == pytest.approx(f(xe) + f(xe, 1) * (out - xe), abs=1e-12)
+def _divided_difference(x, y) -> float:
+    """The highest divided difference f[x0, ..., xk]."""
+    d = list(map(float, y))
+    for j in range(1, len(x)):
+        d = [(d[i + 1] - d[i]) / (x[i + j] - x[i]) for i in range(len(d) - 1)]
+    return d[0]
+
+
+def test_spline_is_opensims_simmspline_and_continues_along_its_end_tangents():
+    """The Forsythe-Malcolm-Moler end conditions (not natural): on the first and last intervals the third
+    derivative is that of the cubic through the four end points; with four points the spline IS that cubic;
+    interpolation at the knots; C2 inside; linear continuation with zero second and third derivative outside;
+    and, when OpenSim's bindings are installed, equal to ``opensim.SimmSpline`` (value, d1, d2) to 1e-12."""
+    x = np.array([-2.0, -1.3, -1.0, -0.2, 0.0, 0.35, 1.1])
+    y = np.array([0.1, 0.05, -0.02, 0.02, 0.06, -0.1, 0.3])
+    f = fn.Spline(tuple(x), tuple(y))
+    np.testing.assert_allclose(f(x), y, atol=1e-15)
+    assert f(x[0] + 1e-3, 3) == pytest.approx(6 * _divided_difference(x[:4], y[:4]), rel=1e-10)
+    assert f(x[-1] - 1e-3, 3) == pytest.approx(6 * _divided_difference(x[-4:], y[-4:]), rel=1e-10)
+    assert abs(f(x[0], 2)) > 1e-3 and abs(f(x[-1], 2)) > 1e-3  # not natural
+    for xi in x[1:-1]:  # value, slope and curvature continuous at the inner knots
+        for order in (0, 1, 2):
+            assert f(xi - 1e-11, order) == pytest.approx(f(xi + 1e-11, order), abs=1e-8)
+    for xe, out in ((x[0], -2.7), (x[-1], 1.9)):
+        assert f(out) == pytest.approx(f(xe) + f(xe, 1) * (out - xe), abs=1e-14)
+        assert f(out, 1) == f(xe, 1) and f(out, 2) == 0.0 and f(out, 3) == 0.0
+    x4, y4 = (0.0, 1.0, 2.5, 3.0), (0.0, 2.0, 1.0, 3.0)  # four points: the interpolating cubic itself
+    cubic = np.polyfit(x4, y4, 3)
+    t = np.linspace(0.0, 3.0, 31)
+    for order in range(4):
+        np.testing.assert_allclose(fn.Spline(x4, y4)(t, order), np.polyval(np.polyder(cubic, order), t), atol=1e-11)
+    assert fn.Spline((0.0, 1.0), (1.0, 3.0))(np.array([-1.0, 0.25, 2.0])).tolist() == [-1.0, 1.5, 5.0]
+    try:
+        import opensim
+    except ImportError:
+        return  # the OpenSim comparison needs its bindings; the checks above are independent of them
+    g = opensim.SimmSpline()
+    for xi, yi in zip(x, y):
+        g.addPoint(float(xi), float(yi))
+    xs = np.concatenate([np.linspace(-2.6, 1.7, 173), x])
+    for order in range(3):
+        comps = opensim.StdVectorInt()
+        for _ in range(order):
+            comps.append(0)
+        theirs = [g.calcValue(opensim.Vector(1, float(v))) if order == 0 else
+                  g.calcDerivative(comps, opensim.Vector(1, float(v))) for v in xs]
+        np.testing.assert_allclose(f(xs, order), theirs, rtol=0, atol=1e-12, err_msg=f"order {order}")
+
+
+def test_constant_drives_are_fixed_turns_and_shifts():
+    """A drive without a coordinate (``coord`` omitted, a constant function) is a fixed rotation or translation:
+    J is the explicit product with the fixed turn between the driven rotations, it adds nothing to the motion
+    axes, and a constant translation shifts t only."""
+    from kinefuse.model import rotations as rot
+
+    u = np.array([0.2, -1.0, 0.4]) / np.linalg.norm([0.2, -1.0, 0.4])
+    seg = {"name": "a", "parent": "world", "joint": "custom", "coords": ["p", "r"], "drives": [
+        {"kind": "rotation", "axis": [1.0, 0.0, 0.0], "coord": "p"},
+        {"kind": "rotation", "axis": [0.2, -1.0, 0.4], "function": {"kind": "constant", "value": 0.35}},
+        {"kind": "rotation", "axis": [0.0, 0.0, 1.0], "coord": "r", "function": {"kind": "linear", "slope": -2.0}},
+        {"kind": "translation", "axis": [0.0, 1.0, 0.0], "function": {"kind": "constant", "value": -0.03}},
+        {"kind": "translation", "axis": [1.0, 0.0, 0.0], "coord": "p", "function": {"kind": "linear", "slope": 0.1}}]}
+    joint = parse_spec({"segments": [seg]}).body.segments[0].joint
+    rng = np.random.default_rng(3)
+    q, qd, qdd = rng.normal(size=(3, 7, 2))
+    J, S, _, _ = joint.jet(q, qd, qdd)
+    want = rot.elementary(0, q[:, 0]) @ rot.exp(0.35 * u) @ rot.elementary(2, -2.0 * q[:, 1])
+    np.testing.assert_allclose(J, want, atol=1e-14)
+    np.testing.assert_allclose(S[:, :, 0], np.broadcast_to([1.0, 0.0, 0.0], (7, 3)), atol=1e-15)
+    np.testing.assert_allclose(S[:, :, 1], -2.0 * (rot.elementary(0, q[:, 0]) @ rot.exp(0.35 * u))[:, :, 2],
+                               atol=1e-14)
+    t, T, _, _ = joint.translation_jet(q, qd, qdd)
+    np.testing.assert_allclose(t, np.stack([0.1 * q[:, 0], np.full(7, -0.03), np.zeros(7)], -1), atol=1e-15)
+    np.testing.assert_allclose(T[:, 0, 0], 0.1)
+    np.testing.assert_allclose(T[:, 1:, 0], 0.0)
+    np.testing.assert_allclose(T[:, :, 1], 0.0)
+    assert joint.translational == (False, False)
 
 
 @pytest.mark.parametrize("edit, match", [
@@ -159,6 +246,10 @@ def test_spline_is_natural_and_continues_along_its_end_tangents():
     (lambda s: s["drives"][1]["function"].update(kind="sine"), r"drives\[1\].function.kind: unknown function kind"),
     (lambda s: s["drives"][2]["function"].update(x=[0.0, 0.0, 1.0, 2.0, 3.0, 4.0]), r"function.x: must increase"),
     (lambda s: s["drives"][3].update(speed=1), r"drives\[3\].speed: unknown field"),
+    (lambda s: s["drives"][2].pop("coord"), r"drives\[2\].coord: is required unless the function is a constant"),
+    (lambda s: s["drives"][0].pop("coord"), r"drives\[0\].coord: is required unless"),
+    (lambda s: s["drives"][1].update(function={"kind": "composite", "inner": {"kind": "linear"}}),
+     r"drives\[1\].function.outer: must be a table with a kind"),
     (lambda s: s.update(coords=["knee", "abd", "spare"]), r"coords: coordinate\(s\) spare drive nothing"),
     (lambda s: s["drives"].extend([{"kind": "rotation", "axis": [1.0, 0.0, 0.0], "coord": "abd"}] * 2),
      "at most 3 rotation drives"),

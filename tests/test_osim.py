@@ -485,6 +485,26 @@ def test_other_functions():
         OsimFunction("spline", x=[0, 0], y=[1, 2])
 
 
+def test_functions_are_evaluated_by_kinefuse_model_functions():
+    """One implementation: each OsimFunction is a kinefuse.model.functions.Function (SimmSpline -> Spline,
+    the multiplier's inner function included), and value / d1 / d2 are its orders 0, 1, 2."""
+    from kinefuse.model import functions as fn
+
+    x, y = [-1.0, 0.0, 0.5, 2.0, 2.5], [0.0, 1.0, 0.2, 2.0, 1.0]
+    cases = [(OsimFunction("spline", x=x, y=y), fn.Spline), (OsimFunction("piecewise_linear", x=x, y=y),
+             fn.PiecewiseLinear), (OsimFunction("polynomial", coefficients=[1.0, 2.0, 3.0]), fn.Polynomial),
+             (OsimFunction("linear", coefficients=[2.0, -1.0]), fn.Linear),
+             (OsimFunction("constant", coefficients=[0.25]), fn.Constant),
+             (OsimFunction("multiplier", scale=-1.5, inner=OsimFunction("spline", x=x, y=y)), fn.Multiplier)]
+    t = np.linspace(-2.0, 3.0, 37)
+    for f, cls in cases:
+        g = f.to_function()
+        assert isinstance(g, cls) and g.kind == f.kind
+        for order, ours in enumerate((f.value, f.d1, f.d2)):
+            np.testing.assert_array_equal(ours(t), g(t, order))
+    assert cases[-1][0].to_function().function == fn.Spline(tuple(x), tuple(y))
+
+
 # --- bad input ----------------------------------------------------------------------------------------------
 
 

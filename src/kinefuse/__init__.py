@@ -7,9 +7,9 @@ angle; Euler sequences are intrinsic; world Z is up and gravity ``[0, 0, -9.81]`
 otherwise.
 """
 
-from .api import Result, estimate
+from .api import Result, estimate, load_model
 from .model import Body, SpecError, forward, load_spec
-from .sensors import Model, Sensor, check_derivatives, load_model, register_sensor_type
+from .sensors import Model, Sensor, check_derivatives, register_sensor_type
 
 __version__ = "0.1.0"
 __all__ = ["Body", "Model", "Result", "Sensor", "SpecError", "check_derivatives", "estimate", "forward",

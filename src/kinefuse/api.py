@@ -20,7 +20,8 @@ from .io.bind import bind, read_recordings
 from .io.recording import Recording, merge
 from .io.results import write_netcdf, write_states_csv, write_summary
 from .model.spec import SpecError, read_toml
-from .sensors.registry import Model, load_model
+from .sensors.registry import Model
+from .sensors.registry import load_model as _load_model
 
 Method = Literal["filter", "smoother"]
 
@@ -149,6 +150,18 @@ class Result:
         return [out / "states.csv", out / "results.nc", out / "summary.json"]
 
 
+def load_model(source: str | Path | dict) -> Model:
+    """A model from a TOML file, a built-in name (``arm7``, ``fullbody``), a dict shaped like the TOML, or an
+    OpenSim ``.osim`` file (read without OpenSim and converted with default priors: marker placements and
+    segment sizes 2 cm, :func:`kinefuse.io.osim_model.model_from_osim`)."""
+    if isinstance(source, (str, Path)) and str(source).lower().endswith(".osim"):
+        from .io.osim import read_osim
+        from .io.osim_model import model_from_osim
+
+        return model_from_osim(read_osim(source))
+    return _load_model(source)
+
+
 def load_options(model: Model, config: str | Path | None = None, calibration: str | None = None,
                  **overrides) -> EstimationOptions:
     """The model's ``[estimation]`` table, then a ``--config`` file's, then explicit overrides."""
@@ -169,13 +182,15 @@ def load_options(model: Model, config: str | Path | None = None, calibration: st
 def estimate(model: Model | str | Path, *recordings: Recording | str | Path, method: Method = "filter",
              options: EstimationOptions | None = None, config: str | Path | None = None,
              calibration: str | None = None, progress: Callable[[int, int], None] | None = None,
-             lab_axes: Sequence[str] | None = None) -> Result:
+             lab_axes: Sequence[str] | None = None, ik_setup: str | Path | None = None) -> Result:
     """Estimate the movement (and calibration) in ``recordings`` with ``model``.
 
     ``model``: a :class:`Model`, a TOML path or a built-in name; ``recordings``: Recording objects or paths
     (CSV, TRC, C3D), fused on one timeline. ``lab_axes`` turns marker files' lab axes into the model's (e.g.
     ``("x", "z", "-y")`` for a Z-up lab and a Y-up model; default: a ``[recording] lab_axes`` entry of the
-    ``config`` file, else the file's axes as they are). Raises :class:`SpecError` for bad input.
+    ``config`` file, else the file's axes as they are). ``ik_setup``: an OpenSim IK setup XML whose marker
+    weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`).
+    Raises :class:`SpecError` for bad input.
     """
     if not isinstance(model, Model):
         model = load_model(model)
@@ -195,6 +210,13 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         raise SpecError("no recording given")
     rec = recs[0] if len(recs) == 1 else merge(recs)
     notes: list[str] = []
+    if ik_setup is not None:
+        from .io.ik_setup import apply_ik_setup, read_ik_setup, task_readings
+
+        model, tasks, ik_notes = apply_ik_setup(model, read_ik_setup(ik_setup))
+        notes += ik_notes
+        if tasks:
+            rec = merge([rec, task_readings(rec.time, tasks)])
     readings = bind(model, rec, notes)
     run = run_smoother if method == "smoother" else run_filter
     out = run(model.body, model.sensors, rec.time, readings, options, progress)

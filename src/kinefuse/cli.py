@@ -34,7 +34,7 @@ def _check_out(out: Path) -> None:
 
 @app.command()
 def simulate(
-    model: str = typer.Argument(..., help="a TOML model spec or a built-in name (arm7, fullbody)"),
+    model: str = typer.Argument(..., help="a TOML model spec, a built-in name (arm7, fullbody) or an OpenSim .osim"),
     duration: float = typer.Option(10.0, help="trial length (s)"),
     rate: float = typer.Option(100.0, help="frames per second (Hz)"),
     seed: int = typer.Option(0, help="random seed; the output is deterministic for a seed"),
@@ -53,7 +53,7 @@ def simulate(
                                               "as the estimator's process model)"),
 ) -> None:
     """Simulate a recording: writes recording.csv, truth.csv, model_true.toml (and simulation.json)."""
-    from .sensors import load_model
+    from .api import load_model
     from .sim.simulate import SimOptions, simulate as run, write_simulation
 
     _check_out(out)
@@ -137,14 +137,17 @@ class _progress:
 
 @app.command()
 def estimate(
-    model: str = typer.Argument(..., help="a TOML model spec or a built-in name (arm7, fullbody)"),
-    recordings: list[Path] = typer.Argument(..., help="one or more recordings (CSV, TRC, C3D), fused on one "
-                                                      "timeline"),
+    model: str = typer.Argument(..., help="a TOML model spec, a built-in name (arm7, fullbody) or an OpenSim .osim"),
+    recordings: list[Path] = typer.Argument(..., help="one or more recordings (CSV, TRC, C3D, OpenSense .sto, "
+                                                      "*.map.toml), fused on one timeline"),
     out: Path = typer.Option(Path("kinefuse-out"), help="output folder"),
-    method: str = typer.Option("filter", help="filter (causal, real time) | smoother (offline: every frame uses the whole trial)"),
+    method: str = typer.Option("filter", help="filter (causal, real time) | smoother (offline: every frame uses "
+                                              "the whole trial)"),
     config: Optional[Path] = typer.Option(None, help="a TOML file with an \\[estimation] table (and a "
                                                      "\\[recording] table: lab_axes)"),
     calibration: Optional[str] = typer.Option(None, help="all | sensors | off (default: the options' value, all)"),
+    ik_setup: Optional[Path] = typer.Option(None, help="an OpenSim IK setup XML: marker weights become noise, "
+                                                       "coordinate tasks priors"),
 ) -> None:
     """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""
     from .api import estimate as run
@@ -154,7 +157,8 @@ def estimate(
         if method not in ("filter", "smoother"):
             raise SpecError(f"--method: must be filter or smoother, got {method!r}")
         with _progress() as bar:
-            res = run(model, *recordings, method=method, config=config, calibration=calibration, progress=bar)
+            res = run(model, *recordings, method=method, config=config, calibration=calibration, progress=bar,
+                      ik_setup=ik_setup)
         written = res.write(out)
     except SpecError as e:
         _fail(str(e))

@@ -23,7 +23,7 @@
 * ``SimmSpline`` (and ``NaturalCubicSpline``, which OpenSim 4.6 reads as a ``SimmSpline``) is the
   Forsythe-Malcolm-Moler cubic spline: its end conditions match the third derivative at each end to the
   third divided difference of the four end points (NOT a natural spline), and it extrapolates linearly
-  with the end slope;
+  with the end slope (the functions are evaluated by :mod:`kinefuse.model.functions`, the one implementation);
 * a ``CoordinateCouplerConstraint`` sets ``q_dependent = scale_factor * f(q_independent)``.
 
 Every rejection is a :class:`~kinefuse.model.spec.SpecError` whose message is one line starting with the
@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kinefuse.model import functions as fn
+from kinefuse.model.functions import Function
 from kinefuse.model.spec import SpecError
 
 __all__ = [
@@ -82,8 +84,6 @@ _FUNCTION_TAGS = {
     "MultiplierFunction": "multiplier",
 }
 _AXIS_NAMES = ("rotation1", "rotation2", "rotation3", "translation1", "translation2", "translation3")
-_TINY_NUMBER = 1e-7  # OpenSim SimmMacros.h: floor on knot spacing
-_ROUNDOFF_ERROR = 2e-13  # OpenSim SimmMacros.h: EQUAL_WITHIN_ERROR tolerance
 _E = np.eye(3)
 
 Transform = tuple[np.ndarray, np.ndarray]
@@ -103,84 +103,6 @@ def _frozen_array(values: Iterable[float] | np.ndarray, shape: tuple[int, ...] |
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _fmm_spline_coefficients(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """OpenSim's ``SimmSpline::calcCoefficients``: y_k + b_k dx + c_k dx^2 + d_k dx^3 on each interval.
-
-    A transcription of the Forsythe-Malcolm-Moler ``spline`` routine that OpenSim uses, end conditions
-    included (third derivatives at both ends from third divided differences; with 3 points, zero).
-    """
-    n = len(x)
-    b = np.zeros(n)
-    c = np.zeros(n)
-    d = np.zeros(n)
-    if n == 2:
-        t = max(_TINY_NUMBER, x[1] - x[0])
-        b[:] = (y[1] - y[0]) / t
-        return b, c, d
-    nm1, nm2 = n - 1, n - 2
-    d[0] = max(_TINY_NUMBER, x[1] - x[0])
-    c[1] = (y[1] - y[0]) / d[0]
-    for i in range(1, nm1):
-        d[i] = max(_TINY_NUMBER, x[i + 1] - x[i])
-        b[i] = 2.0 * (d[i - 1] + d[i])
-        c[i + 1] = (y[i + 1] - y[i]) / d[i]
-        c[i] = c[i + 1] - c[i]
-    b[0] = -d[0]
-    b[nm1] = -d[nm2]
-    c[0] = 0.0
-    c[nm1] = 0.0
-    if n > 3:
-        d31 = max(_TINY_NUMBER, x[3] - x[1])
-        d20 = max(_TINY_NUMBER, x[2] - x[0])
-        d1 = max(_TINY_NUMBER, x[nm1] - x[n - 3])
-        d2 = max(_TINY_NUMBER, x[nm2] - x[n - 4])
-        d30 = max(_TINY_NUMBER, x[3] - x[0])
-        d3 = max(_TINY_NUMBER, x[nm1] - x[n - 4])
-        c[0] = c[2] / d31 - c[1] / d20
-        c[nm1] = c[nm2] / d1 - c[n - 3] / d2
-        c[0] = c[0] * d[0] * d[0] / d30
-        c[nm1] = -c[nm1] * d[nm2] * d[nm2] / d3
-    for i in range(1, n):  # forward elimination
-        t = d[i - 1] / b[i - 1]
-        b[i] -= t * d[i - 1]
-        c[i] -= t * c[i - 1]
-    c[nm1] /= b[nm1]  # back substitution
-    for j in range(nm1):
-        i = nm2 - j
-        c[i] = (c[i] - d[i] * c[i + 1]) / b[i]
-    b[nm1] = (y[nm1] - y[nm2]) / d[nm2] + d[nm2] * (c[nm2] + 2.0 * c[nm1])
-    for i in range(nm1):
-        b[i] = (y[i + 1] - y[i]) / d[i] - d[i] * (c[i + 1] + 2.0 * c[i])
-        d[i] = (c[i + 1] - c[i]) / d[i]
-        c[i] *= 3.0
-    c[nm1] *= 3.0
-    d[nm1] = d[nm2]
-    return b, c, d
-
-
-def _interval(x: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """OpenSim's binary search for the knot interval ``k`` with ``x[k] <= v <= x[k+1]`` (same tie-breaking)."""
-    n = len(x)
-    if n < 3:
-        return np.zeros(v.shape, dtype=np.intp)
-    lo = np.zeros(v.shape, dtype=np.intp)
-    hi = np.full(v.shape, n, dtype=np.intp)
-    k = np.zeros(v.shape, dtype=np.intp)
-    todo = np.ones(v.shape, dtype=bool)
-    for _ in range(4 * n + 8):
-        if not todo.any():
-            break
-        kk = (lo + hi) // 2
-        below = v < x[np.minimum(kk, n - 1)]
-        above = ~below & (v > x[np.minimum(kk + 1, n - 1)])
-        hit = todo & ~below & ~above
-        k = np.where(hit, kk, k)
-        hi = np.where(todo & below, kk, hi)
-        lo = np.where(todo & above, kk, lo)
-        todo &= ~hit
-    return np.clip(k, 0, n - 2)
-
-
 @dataclass(frozen=True, eq=False)
 class OsimFunction:
     """An OpenSim function of one variable.
@@ -193,8 +115,9 @@ class OsimFunction:
     * ``spline`` (``SimmSpline`` / ``NaturalCubicSpline``) and ``piecewise_linear``: knots ``x``, values ``y``;
     * ``multiplier``: ``scale`` times ``inner``.
 
-    ``tag`` is the XML element tag it was read from. :meth:`value`, :meth:`d1` and :meth:`d2` are vectorised
-    and reproduce OpenSim's evaluation, including its extrapolation outside the knots.
+    ``tag`` is the XML element tag it was read from. :meth:`to_function` gives the same function as a
+    :class:`kinefuse.model.functions.Function`, which evaluates it: :meth:`value`, :meth:`d1` and :meth:`d2`
+    (vectorised) delegate to it and reproduce OpenSim's evaluation, including its extrapolation outside the knots.
     """
 
     kind: str
@@ -204,9 +127,7 @@ class OsimFunction:
     scale: float = 1.0
     inner: OsimFunction | None = None
     tag: str = ""
-    _b: np.ndarray = field(init=False, repr=False)
-    _c: np.ndarray = field(init=False, repr=False)
-    _d: np.ndarray = field(init=False, repr=False)
+    _fn: Function = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.kind not in FUNCTION_KINDS:
@@ -222,25 +143,25 @@ class OsimFunction:
             raise ValueError("a polynomial function needs at least one coefficient")
         if self.kind == "multiplier" and self.inner is None:
             raise ValueError("a multiplier function needs an inner function")
-        b = c = d = _frozen_array([])
-        if self.kind in ("spline", "piecewise_linear"):
-            if len(self.x) != len(self.y):
-                raise ValueError(f"x has {len(self.x)} values but y has {len(self.y)}")
-            if len(self.x) < 2:
-                raise ValueError(f"a {self.kind} function needs at least 2 points, got {len(self.x)}")
-            if not np.all(np.isfinite(self.x)) or not np.all(np.isfinite(self.y)):
-                raise ValueError("x and y must be finite")
-            if np.any(np.diff(self.x) <= 0):
-                raise ValueError("x must be strictly increasing")
-            if self.kind == "spline":
-                b, c, d = (_frozen_array(v) for v in _fmm_spline_coefficients(self.x, self.y))
-            else:
-                dx = np.maximum(_TINY_NUMBER, np.diff(self.x))
-                slopes = np.diff(self.y) / dx
-                b = _frozen_array(np.append(slopes, slopes[-1]))
-        object.__setattr__(self, "_b", b)
-        object.__setattr__(self, "_c", c)
-        object.__setattr__(self, "_d", d)
+        object.__setattr__(self, "_fn", self._build())  # validates spline / piecewise-linear knots
+
+    def _build(self) -> Function:
+        kind, c = self.kind, [float(v) for v in self.coefficients]
+        if kind == "constant":
+            return fn.Constant(c[0])
+        if kind == "linear":
+            return fn.Linear(c[0], c[1])
+        if kind == "polynomial":
+            return fn.Polynomial(tuple(c))
+        if kind == "multiplier":
+            assert self.inner is not None
+            return fn.Multiplier(self.scale, self.inner.to_function())
+        xs, ys = tuple(float(v) for v in self.x), tuple(float(v) for v in self.y)
+        return fn.Spline(xs, ys) if kind == "spline" else fn.PiecewiseLinear(xs, ys)
+
+    def to_function(self) -> Function:
+        """The same function as a :class:`kinefuse.model.functions.Function` (which evaluates it)."""
+        return self._fn
 
     @property
     def is_constant(self) -> bool:
@@ -258,74 +179,18 @@ class OsimFunction:
 
     def value(self, x: float | np.ndarray) -> np.ndarray:
         """f(x), elementwise."""
-        return self._eval(np.asarray(x, dtype=np.float64), 0)
+        return np.asarray(self._fn(x, 0), dtype=np.float64)
 
     def d1(self, x: float | np.ndarray) -> np.ndarray:
         """df/dx, elementwise."""
-        return self._eval(np.asarray(x, dtype=np.float64), 1)
+        return np.asarray(self._fn(x, 1), dtype=np.float64)
 
     def d2(self, x: float | np.ndarray) -> np.ndarray:
         """d2f/dx2, elementwise."""
-        return self._eval(np.asarray(x, dtype=np.float64), 2)
+        return np.asarray(self._fn(x, 2), dtype=np.float64)
 
     def __call__(self, x: float | np.ndarray) -> np.ndarray:
         return self.value(x)
-
-    def _eval(self, v: np.ndarray, order: int) -> np.ndarray:
-        kind = self.kind
-        if kind == "constant":
-            return np.full(v.shape, self.coefficients[0] if order == 0 else 0.0)
-        if kind == "linear":
-            a, b = self.coefficients
-            return a * v + b if order == 0 else np.full(v.shape, a if order == 1 else 0.0)
-        if kind == "polynomial":
-            p = np.polynomial.polynomial.Polynomial(self.coefficients[::-1])
-            return np.asarray(p.deriv(order)(v) if order else p(v), dtype=np.float64) + np.zeros(v.shape)
-        if kind == "multiplier":
-            assert self.inner is not None
-            return self.scale * self.inner._eval(v, order)
-        if kind == "spline":
-            return self._spline(v, order)
-        return self._piecewise_linear(v, order)
-
-    def _spline(self, v: np.ndarray, order: int) -> np.ndarray:
-        x, y, b, c, d = self.x, self.y, self._b, self._c, self._d
-        n = len(x)
-        k = _interval(x, v)
-        dx = v - x[k]
-        if order == 0:
-            out = y[k] + dx * (b[k] + dx * (c[k] + dx * d[k]))
-            at0, at1 = y[0], y[n - 1]
-            out0 = y[0] + (v - x[0]) * b[0]
-            out1 = y[n - 1] + (v - x[n - 1]) * b[n - 1]
-        elif order == 1:
-            out = b[k] + dx * (2.0 * c[k] + 3.0 * dx * d[k])
-            at0, at1, out0, out1 = b[0], b[n - 1], b[0], b[n - 1]
-        else:
-            out = 2.0 * c[k] + 6.0 * dx * d[k]
-            at0, at1, out0, out1 = 2.0 * c[0], 2.0 * c[n - 1], 0.0, 0.0
-        out = np.where(np.abs(v - x[n - 1]) <= _ROUNDOFF_ERROR, at1, out)
-        out = np.where(np.abs(v - x[0]) <= _ROUNDOFF_ERROR, at0, out)
-        out = np.where(v > x[n - 1], out1, out)
-        return np.where(v < x[0], out0, out)
-
-    def _piecewise_linear(self, v: np.ndarray, order: int) -> np.ndarray:
-        x, y, b = self.x, self.y, self._b
-        n = len(x)
-        if order >= 2:
-            return np.zeros(v.shape)
-        k = _interval(x, v)
-        if order == 0:
-            out = y[k] + (v - x[k]) * b[k]
-            out = np.where(np.abs(v - x[n - 1]) <= _ROUNDOFF_ERROR, y[n - 1], out)
-            out = np.where(np.abs(v - x[0]) <= _ROUNDOFF_ERROR, y[0], out)
-            out = np.where(v > x[n - 1], y[n - 1] + (v - x[n - 1]) * b[n - 1], out)
-            return np.where(v < x[0], y[0] + (v - x[0]) * b[0], out)
-        out = b[k]
-        out = np.where(np.abs(v - x[n - 1]) <= _ROUNDOFF_ERROR, b[n - 1], out)
-        out = np.where(np.abs(v - x[0]) <= _ROUNDOFF_ERROR, b[0], out)
-        out = np.where(v > x[n - 1], b[n - 1], out)
-        return np.where(v < x[0], b[0], out)
 
 
 def _linear(slope: float = 1.0, intercept: float = 0.0) -> OsimFunction:

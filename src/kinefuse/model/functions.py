@@ -5,11 +5,26 @@ translations are splines of the knee angle). Each function here is immutable and
 ``f(x, order)`` is the value (``order = 0``) or the first, second or third derivative at ``x`` (any shape).
 The third derivative is needed for the exact angular-acceleration Jacobians of inertial sensors.
 
-Kinds (``kind`` in a spec table): ``constant`` (``value``), ``linear`` (``slope``, ``intercept``), ``spline``
-(natural cubic spline through ``x``, ``y``: second derivative zero at both ends, as OpenSim's
-NaturalCubicSpline; outside ``[x0, xn]`` it continues linearly), ``piecewise_linear`` (``x``, ``y``; linear
-beyond the ends), ``polynomial`` (``coefficients``, highest power first, as OpenSim), ``multiplier``
-(``scale`` times an inner ``function``).
+This module is the only implementation of these functions: :mod:`kinefuse.io.osim` evaluates OpenSim's
+functions through it (``OsimFunction.to_function``), and each kind reproduces OpenSim 4's evaluation, knot
+search, end handling and extrapolation included.
+
+Kinds (``kind`` in a spec table):
+
+* ``constant`` (``value``);
+* ``linear`` (``slope``, ``intercept``);
+* ``spline`` (``x``, ``y``): OpenSim's ``SimmSpline`` (which OpenSim 4 also uses for ``NaturalCubicSpline``), the
+  Forsythe-Malcolm-Moler cubic spline. Its end conditions are NOT natural: the third derivative on the first
+  and on the last interval equals that of the cubic through the four end points (six times their third divided
+  difference; zero with three points; a straight line with two). Outside ``[x0, xn]`` it continues linearly
+  with the end slope (second and third derivatives zero there); inside, the third derivative is piecewise
+  constant;
+* ``piecewise_linear`` (``x``, ``y``; linear beyond the ends with the end slopes);
+* ``polynomial`` (``coefficients``, highest power first, as OpenSim);
+* ``multiplier`` (``scale`` times an inner ``function``);
+* ``composite`` (``outer(inner(x))``, ``outer`` and ``inner`` functions; the chain rule to the third derivative).
+  What a coordinate coupler turns into: an axis driven by ``g(q_dep)`` with ``q_dep = s f(q_ind)`` is
+  ``Composite(g, Multiplier(s, f))`` of ``q_ind``.
 """
 
 from __future__ import annotations
@@ -17,6 +32,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+_TINY_NUMBER = 1e-7  # OpenSim SimmMacros.h: floor on knot spacing
+_ROUNDOFF_ERROR = 2e-13  # OpenSim SimmMacros.h: EQUAL_WITHIN_ERROR tolerance
 
 
 class Function:
@@ -59,56 +77,175 @@ class Polynomial(Function):
     def __call__(self, x, order: int = 0):
         c = np.polyder(np.asarray(self.coefficients, dtype=float), order) if order else np.asarray(
             self.coefficients, dtype=float)
-        return np.polyval(c, np.asarray(x, dtype=float)) if c.size else np.zeros(np.shape(x))
+        x = np.asarray(x, dtype=float)
+        return np.polyval(c, x) + np.zeros(x.shape) if c.size else np.zeros(x.shape)
+
+
+def _knots(x, y, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    xs, ys = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
+    if len(xs) != len(ys):
+        raise ValueError(f"x has {len(xs)} values but y has {len(ys)}")
+    if len(xs) < 2:
+        raise ValueError(f"a {kind} function needs at least 2 points, got {len(xs)}")
+    if not np.all(np.isfinite(xs)) or not np.all(np.isfinite(ys)):
+        raise ValueError("x and y must be finite")
+    if np.any(np.diff(xs) <= 0):
+        raise ValueError("x must be strictly increasing")
+    return xs, ys
+
+
+def _interval(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """OpenSim's binary search for the knot interval ``k`` with ``x[k] <= v <= x[k+1]`` (same tie-breaking)."""
+    n = len(x)
+    if n < 3:
+        return np.zeros(v.shape, dtype=np.intp)
+    lo = np.zeros(v.shape, dtype=np.intp)
+    hi = np.full(v.shape, n, dtype=np.intp)
+    k = np.zeros(v.shape, dtype=np.intp)
+    todo = np.ones(v.shape, dtype=bool)
+    for _ in range(4 * n + 8):
+        if not todo.any():
+            break
+        kk = (lo + hi) // 2
+        below = v < x[np.minimum(kk, n - 1)]
+        above = ~below & (v > x[np.minimum(kk + 1, n - 1)])
+        hit = todo & ~below & ~above
+        k = np.where(hit, kk, k)
+        hi = np.where(todo & below, kk, hi)
+        lo = np.where(todo & above, kk, lo)
+        todo &= ~hit
+    return np.clip(k, 0, n - 2)
+
+
+def _ends(v: np.ndarray, x: np.ndarray, out: np.ndarray, at0, at1, out0, out1) -> np.ndarray:
+    """OpenSim's end handling: values at the end knots (within round-off), then beyond them."""
+    n = len(x)
+    out = np.where(np.abs(v - x[n - 1]) <= _ROUNDOFF_ERROR, at1, out)
+    out = np.where(np.abs(v - x[0]) <= _ROUNDOFF_ERROR, at0, out)
+    out = np.where(v > x[n - 1], out1, out)
+    return np.where(v < x[0], out0, out)
 
 
 @dataclass(frozen=True)
 class PiecewiseLinear(Function):
+    """OpenSim's ``PiecewiseLinearFunction``: straight lines between the knots, and beyond the ends with the end
+    segments' slopes (OpenSim's knot search decides which slope a knot takes)."""
+
     x: tuple[float, ...]
     y: tuple[float, ...]
     kind = "piecewise_linear"
 
+    def __post_init__(self) -> None:
+        xs, ys = _knots(self.x, self.y, self.kind)
+        slopes = np.diff(ys) / np.maximum(_TINY_NUMBER, np.diff(xs))
+        object.__setattr__(self, "_xs", xs)
+        object.__setattr__(self, "_ys", ys)
+        object.__setattr__(self, "_b", np.append(slopes, slopes[-1]))
+
     def __call__(self, x, order: int = 0):
-        xs, ys = np.asarray(self.x), np.asarray(self.y)
-        x = np.asarray(x, dtype=float)
-        i = np.clip(np.searchsorted(xs, x, side="right") - 1, 0, len(xs) - 2)
-        slope = (ys[i + 1] - ys[i]) / (xs[i + 1] - xs[i])
+        xs, ys, b = self._xs, self._ys, self._b
+        v = np.asarray(x, dtype=float)
+        if order >= 2:
+            return np.zeros(v.shape)
+        n = len(xs)
+        k = _interval(xs, v)
         if order == 0:
-            return ys[i] + slope * (x - xs[i])
-        return slope if order == 1 else np.zeros(x.shape)
+            out = ys[k] + (v - xs[k]) * b[k]
+            return _ends(v, xs, out, ys[0], ys[n - 1], ys[0] + (v - xs[0]) * b[0],
+                         ys[n - 1] + (v - xs[n - 1]) * b[n - 1])
+        return _ends(v, xs, b[k], b[0], b[n - 1], b[0], b[n - 1])
+
+
+def _fmm_coefficients(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OpenSim's ``SimmSpline::calcCoefficients``: y_k + b_k dx + c_k dx^2 + d_k dx^3 on each interval.
+
+    A transcription of the Forsythe-Malcolm-Moler ``spline`` routine that OpenSim uses, end conditions
+    included (third derivatives at both ends from third divided differences; with 3 points, zero).
+    """
+    n = len(x)
+    b = np.zeros(n)
+    c = np.zeros(n)
+    d = np.zeros(n)
+    if n == 2:
+        t = max(_TINY_NUMBER, x[1] - x[0])
+        b[:] = (y[1] - y[0]) / t
+        return b, c, d
+    nm1, nm2 = n - 1, n - 2
+    d[0] = max(_TINY_NUMBER, x[1] - x[0])
+    c[1] = (y[1] - y[0]) / d[0]
+    for i in range(1, nm1):
+        d[i] = max(_TINY_NUMBER, x[i + 1] - x[i])
+        b[i] = 2.0 * (d[i - 1] + d[i])
+        c[i + 1] = (y[i + 1] - y[i]) / d[i]
+        c[i] = c[i + 1] - c[i]
+    b[0] = -d[0]
+    b[nm1] = -d[nm2]
+    c[0] = 0.0
+    c[nm1] = 0.0
+    if n > 3:
+        d31 = max(_TINY_NUMBER, x[3] - x[1])
+        d20 = max(_TINY_NUMBER, x[2] - x[0])
+        d1 = max(_TINY_NUMBER, x[nm1] - x[n - 3])
+        d2 = max(_TINY_NUMBER, x[nm2] - x[n - 4])
+        d30 = max(_TINY_NUMBER, x[3] - x[0])
+        d3 = max(_TINY_NUMBER, x[nm1] - x[n - 4])
+        c[0] = c[2] / d31 - c[1] / d20
+        c[nm1] = c[nm2] / d1 - c[n - 3] / d2
+        c[0] = c[0] * d[0] * d[0] / d30
+        c[nm1] = -c[nm1] * d[nm2] * d[nm2] / d3
+    for i in range(1, n):  # forward elimination
+        t = d[i - 1] / b[i - 1]
+        b[i] -= t * d[i - 1]
+        c[i] -= t * c[i - 1]
+    c[nm1] /= b[nm1]  # back substitution
+    for j in range(nm1):
+        i = nm2 - j
+        c[i] = (c[i] - d[i] * c[i + 1]) / b[i]
+    b[nm1] = (y[nm1] - y[nm2]) / d[nm2] + d[nm2] * (c[nm2] + 2.0 * c[nm1])
+    for i in range(nm1):
+        b[i] = (y[i + 1] - y[i]) / d[i] - d[i] * (c[i + 1] + 2.0 * c[i])
+        d[i] = (c[i + 1] - c[i]) / d[i]
+        c[i] *= 3.0
+    c[nm1] *= 3.0
+    d[nm1] = d[nm2]
+    return b, c, d
 
 
 @dataclass(frozen=True)
 class Spline(Function):
-    """Natural cubic spline through ``(x, y)``; linear continuation outside the knots."""
+    """OpenSim's ``SimmSpline`` through ``(x, y)``: the Forsythe-Malcolm-Moler cubic spline (see the module
+    docstring for its end conditions); linear continuation with the end slopes outside the knots."""
 
     x: tuple[float, ...]
     y: tuple[float, ...]
     kind = "spline"
 
     def __post_init__(self) -> None:
-        from scipy.interpolate import CubicSpline
-
-        xs, ys = np.asarray(self.x, dtype=float), np.asarray(self.y, dtype=float)
-        object.__setattr__(self, "_cs", CubicSpline(xs, ys, bc_type="natural", extrapolate=True))
+        xs, ys = _knots(self.x, self.y, self.kind)
+        b, c, d = _fmm_coefficients(xs, ys)
+        for name, value in (("_xs", xs), ("_ys", ys), ("_b", b), ("_c", c), ("_d", d)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     def __call__(self, x, order: int = 0):
-        x = np.asarray(x, dtype=float)
-        x0, x1 = self.x[0], self.x[-1]
-        inside = np.clip(x, x0, x1)
-        out = self._cs(inside, order) if order <= 3 else np.zeros(x.shape)
-        lo, hi = x < x0, x > x1
-        if np.any(lo) or np.any(hi):  # natural ends: continue along the end tangents
-            out = np.array(out, dtype=float)
-            for mask, xe in ((lo, x0), (hi, x1)):
-                if np.any(mask):
-                    if order == 0:
-                        out[mask] = self._cs(xe) + self._cs(xe, 1) * (x[mask] - xe)
-                    elif order == 1:
-                        out[mask] = self._cs(xe, 1)
-                    else:
-                        out[mask] = 0.0
-        return out
+        xs, ys, b, c, d = self._xs, self._ys, self._b, self._c, self._d
+        v = np.asarray(x, dtype=float)
+        n = len(xs)
+        if order >= 4:
+            return np.zeros(v.shape)
+        k = _interval(xs, v)
+        dx = v - xs[k]
+        if order == 0:
+            out = ys[k] + dx * (b[k] + dx * (c[k] + dx * d[k]))
+            return _ends(v, xs, out, ys[0], ys[n - 1], ys[0] + (v - xs[0]) * b[0],
+                         ys[n - 1] + (v - xs[n - 1]) * b[n - 1])
+        if order == 1:
+            out = b[k] + dx * (2.0 * c[k] + 3.0 * dx * d[k])
+            return _ends(v, xs, out, b[0], b[n - 1], b[0], b[n - 1])
+        if order == 2:
+            out = 2.0 * c[k] + 6.0 * dx * d[k]
+            return _ends(v, xs, out, 2.0 * c[0], 2.0 * c[n - 1], 0.0, 0.0)
+        return _ends(v, xs, 6.0 * d[k], 6.0 * d[0], 6.0 * d[n - 1], 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -119,3 +256,28 @@ class Multiplier(Function):
 
     def __call__(self, x, order: int = 0):
         return self.scale * self.function(x, order)
+
+
+@dataclass(frozen=True)
+class Composite(Function):
+    """``outer(inner(x))``; derivatives by the chain rule (Faa di Bruno to the third order)."""
+
+    outer: Function
+    inner: Function
+    kind = "composite"
+
+    def __call__(self, x, order: int = 0):
+        h0 = self.inner(x, 0)
+        if order == 0:
+            return self.outer(h0, 0)
+        h1 = self.inner(x, 1)
+        g1 = self.outer(h0, 1)
+        if order == 1:
+            return g1 * h1
+        h2 = self.inner(x, 2)
+        g2 = self.outer(h0, 2)
+        if order == 2:
+            return g2 * h1 * h1 + g1 * h2
+        if order == 3:
+            return self.outer(h0, 3) * h1 ** 3 + 3.0 * g2 * h1 * h2 + g1 * self.inner(x, 3)
+        raise ValueError(f"composite functions have derivatives to order 3, not {order}")

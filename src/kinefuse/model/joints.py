@@ -35,11 +35,15 @@ _AXIS = {"x": 0, "y": 1, "z": 2}
 @dataclass(frozen=True)
 class Drive:
     """One axis of a ``custom`` joint: a rotation about, or a translation along, ``axis`` (unit, joint frame) by
-    ``function(θ[coord])`` (rad or m)."""
+    ``function(θ[coord])`` (rad or m).
+
+    ``coord = -1``: no coordinate, a fixed rotation or translation by the function's (constant) value
+    ``function(0)`` (OpenSim's Constant transform axes and locked coordinates): it is part of ``J`` (or ``t``)
+    but adds nothing to the motion axes ``S`` (or ``T``)."""
 
     kind: Literal["rotation", "translation"]
     axis: tuple[float, float, float]
-    coord: int  # index into the joint's coordinates
+    coord: int  # index into the joint's coordinates; -1: none (a constant)
     function: Function
 
 
@@ -52,7 +56,8 @@ class Joint:
     ``drives``: custom only (OpenSim's CustomJoint): rotations applied in order, each about its axis in the frame
     the earlier ones turned (intrinsic, as the euler joint), by a function of one coordinate; translations
     along axes of the joint frame, summed, each a function of one coordinate, applied before the rotations
-    (the child's origin moves; the rotations turn about it).
+    (the child's origin moves; the rotations turn about it). A drive with ``coord = -1`` is a constant (see
+    :class:`Drive`).
     """
 
     type: JointType
@@ -88,6 +93,9 @@ class Joint:
             if d.kind != "translation":
                 continue
             b = np.asarray(d.axis)
+            if d.coord < 0:
+                t = t + d.function(np.zeros(shape), 0)[..., None] * b
+                continue
             x, xd, xdd = q[..., d.coord], qd[..., d.coord], qdd[..., d.coord]
             f0, f1, f2, f3 = (d.function(x, o) for o in range(4))
             t = t + f0[..., None] * b
@@ -156,7 +164,8 @@ class Joint:
 
     def _custom_jet(self, q, qd, qdd):
         """The euler recursion with arbitrary axes and angles ``φ_i = f_i(θ_c)``; the motion axis of coordinate
-        ``c`` is ``S_c = Σ_{i: c_i = c} f_i'(θ_c) s_i`` (``s_i`` the i-th axis in the joint frame)."""
+        ``c`` is ``S_c = Σ_{i: c_i = c} f_i'(θ_c) s_i`` (``s_i`` the i-th axis in the joint frame); a constant
+        drive (``c_i = -1``) turns ``J`` by its fixed angle and contributes to no ``S_c``."""
         shape = q.shape[:-1]
         n = self.ncoords
         J = np.broadcast_to(np.eye(3), shape + (3, 3))
@@ -167,6 +176,9 @@ class Joint:
             if d.kind != "rotation":
                 continue
             a = np.asarray(d.axis)
+            if d.coord < 0:  # a fixed turn: changes J (and the later axes), not w
+                J = J @ rot.exp(d.function(np.zeros(shape), 0)[..., None] * a)
+                continue
             x, xd, xdd = q[..., d.coord], qd[..., d.coord], qdd[..., d.coord]
             f0, f1, f2, f3 = (d.function(x, o) for o in range(4))
             phid = f1 * xd

@@ -65,13 +65,15 @@ def builtin_path(name: str) -> Path:
 
 
 def load_spec(source: str | Path) -> ModelSpec:
-    """Load a spec from a TOML file or a built-in name (``arm7``, ``fullbody``)."""
+    """Load a spec from a TOML file or a built-in name (``arm7``, ``fullbody``); ``.osim`` models are read one
+    layer up, by :func:`kinefuse.api.load_model`."""
     if isinstance(source, str) and source in BUILTIN_MODELS:
         path = builtin_path(source)
         return parse_spec(read_toml(path, "model"), source=f"{source} (built-in)")
     path = Path(source)
-    if path.suffix.lower() == ".osim":
-        raise SpecError(f"{path}: OpenSim models are not supported in this version (use a TOML model)")
+    if path.suffix.lower() == ".osim":  # the model layer does not read foreign files; the API does
+        raise SpecError(f"{path}: an OpenSim model: load it with kinefuse.load_model (or kinefuse estimate), which "
+                        "converts it (kinefuse.io.osim_model)")
     if not path.exists() and not path.suffix:
         raise SpecError(
             f"{source}: no such model file, and not a built-in model ({', '.join(BUILTIN_MODELS)})"
@@ -211,7 +213,8 @@ def _joint(w: _Where, t: dict) -> Joint:
 
 
 _FUNCTION_KEYS = {"constant": {"value"}, "linear": {"slope", "intercept"}, "spline": {"x", "y"},
-                  "piecewise_linear": {"x", "y"}, "polynomial": {"coefficients"}, "multiplier": {"scale", "function"}}
+                  "piecewise_linear": {"x", "y"}, "polynomial": {"coefficients"}, "multiplier": {"scale", "function"},
+                  "composite": {"outer", "inner"}}
 
 
 def _function(w: _Where, key: str, t: Any) -> fn.Function:
@@ -236,6 +239,8 @@ def _function(w: _Where, key: str, t: Any) -> fn.Function:
         return fn.Polynomial(tuple(float(x) for x in c))
     if kind == "multiplier":
         return fn.Multiplier(number(sub, t, "scale"), _function(sub, "function", t.get("function")))
+    if kind == "composite":
+        return fn.Composite(_function(sub, "outer", t.get("outer")), _function(sub, "inner", t.get("inner")))
     xs, ys = t.get("x"), t.get("y")
     ok = (isinstance(xs, list) and isinstance(ys, list) and len(xs) == len(ys) >= 2
           and all(_real(v) for v in xs + ys))
@@ -248,7 +253,9 @@ def _function(w: _Where, key: str, t: Any) -> fn.Function:
 
 
 def _custom_joint(w: _Where, t: dict) -> Joint:
-    """``joint = "custom"``: ``coords`` and ``drives`` (OpenSim's CustomJoint; see :class:`.joints.Joint`)."""
+    """``joint = "custom"``: ``coords`` and ``drives`` (OpenSim's CustomJoint; see :class:`.joints.Joint`).
+
+    A drive without ``coord`` is a constant turn or shift (its function must be ``kind = "constant"``)."""
     for key in ("sequence", "axis"):
         if key in t:
             raise w.err(key, f"a custom joint has drives, not {'a sequence' if key == 'sequence' else 'an axis'}")
@@ -280,11 +287,16 @@ def _custom_joint(w: _Where, t: dict) -> Joint:
             raise sub.err("axis", "must be a nonzero vector")
         a = a / scale
         a = a / np.linalg.norm(a)
+        f = _function(sub, "function", d["function"]) if "function" in d else fn.Linear()
+        if "coord" not in d:  # a fixed turn or shift: only a constant function has a value without a coordinate
+            if f.kind != "constant":
+                raise sub.err("coord", "is required unless the function is a constant (kind = \"constant\")")
+            drives.append(Drive(kind, tuple(float(x) for x in a), -1, f))
+            continue
         c = d.get("coord")
         if c not in coords:
             raise sub.err("coord", f"must be one of the joint's coords {list(coords)}, got {c!r}")
         used.add(c)
-        f = _function(sub, "function", d["function"]) if "function" in d else fn.Linear()
         drives.append(Drive(kind, tuple(float(x) for x in a), coords.index(c), f))
     if sum(d.kind == "rotation" for d in drives) > 3:
         raise w.err("drives", "a custom joint has at most 3 rotation drives")

@@ -75,7 +75,8 @@ def build_model(spec: ModelSpec) -> Model:
 
 
 def load_model(source: str | Path | dict) -> Model:
-    """Load a model from a TOML file, a built-in name (``arm7``, ``fullbody``) or an already-parsed dict.
+    """Load a model from a TOML file, a built-in name (``arm7``, ``fullbody``) or an already-parsed dict
+    (``.osim`` files: :func:`kinefuse.api.load_model`, one layer up).
 
     Raises :class:`~kinefuse.model.spec.SpecError` (one line naming the file and field) for a bad spec.
     """

@@ -1,0 +1,176 @@
+"""OpenSim inverse-kinematics setup files (``--ik-setup FILE``): marker weights as noise, coordinate tasks as
+priors.
+
+OpenSim's InverseKinematicsTool minimises, per frame, ``Σ_i w_i |x_i − x̂_i|² + Σ_c w_c (θ_c − θ̄_c)²`` over the
+markers and coordinates of its ``IKTaskSet``. kinefuse's per-frame cost is ``Σ |r|² / σ²`` for every reading, so
+the same weighting is ``σ_i = s / √w_i`` for marker ``i`` and, for a coordinate task, a pseudo-reading of the
+coordinate, ``θ̄_c`` at every frame, with noise ``σ_c = s / √w_c`` (a goniometer of gain 1 and no bias named
+``<coord>_task``). ``s`` is the noise of a marker of weight 1 (``scale``, default 1 cm). Markers whose task is
+not applied, has weight 0, or that have no task are not used (as in OpenSim) and are dropped from the model.
+
+Supported: ``IKMarkerTask`` and ``IKCoordinateTask`` (``value_type`` ``default_value`` or ``manual_value``),
+inline or in a separate file (``<IKTaskSet file="tasks.xml"/>``, relative to the setup file). ``from_file``
+coordinate tasks are refused (one line). Every rejection is a one-line :class:`SpecError` naming the file.
+"""
+
+from __future__ import annotations
+
+import copy
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..model.spec import SpecError
+from ..sensors.registry import Model, load_model
+from .markers import label_to_name
+from .recording import Recording
+
+__all__ = ["CoordinateTask", "IKSetup", "apply_ik_setup", "read_ik_setup", "task_readings"]
+
+
+@dataclass(frozen=True)
+class CoordinateTask:
+    weight: float
+    value_type: str  # default_value | manual_value
+    value: float  # manual_value's value (rad or m, as OpenSim stores it)
+
+
+@dataclass(frozen=True)
+class IKSetup:
+    source: str
+    marker_weights: dict[str, float]  # sensor name (label_to_name of the task name) -> weight (0: not used)
+    coordinate_tasks: dict[str, CoordinateTask]  # OpenSim coordinate name -> task (applied, weight > 0)
+    model_file: str | None
+    marker_file: str | None
+    time_range: tuple[float, float] | None
+
+
+def _parse(path: Path) -> ET.Element:
+    try:
+        return ET.parse(path).getroot()
+    except FileNotFoundError:
+        raise SpecError(f"{path}: no such file") from None
+    except ET.ParseError as e:
+        raise SpecError(f"{path}: not an XML file ({e})") from None
+
+
+def _flag(el: ET.Element, path: Path) -> bool:
+    text = (el.findtext("apply") or "true").strip().lower()
+    if text not in ("true", "false"):
+        raise SpecError(f"{path}: task {el.get('name')!r}: apply must be true or false, got {text!r}")
+    return text == "true"
+
+
+def _weight(el: ET.Element, path: Path) -> float:
+    text = (el.findtext("weight") or "1").strip()
+    try:
+        w = float(text)
+    except ValueError:
+        raise SpecError(f"{path}: task {el.get('name')!r}: weight is not a number: {text!r}") from None
+    if not np.isfinite(w) or w < 0:
+        raise SpecError(f"{path}: task {el.get('name')!r}: weight must be >= 0, got {text!r}")
+    return w
+
+
+def read_ik_setup(path: str | Path) -> IKSetup:
+    """Read an OpenSim IK setup (or a bare IKTaskSet) file."""
+    path = Path(path)
+    root = _parse(path)
+    tool = root.find(".//InverseKinematicsTool")
+    tasks_el = (tool if tool is not None else root).find(".//IKTaskSet")
+    if tasks_el is None and root.tag == "IKTaskSet":
+        tasks_el = root
+    if tasks_el is None:
+        raise SpecError(f"{path}: no IKTaskSet (not an OpenSim inverse-kinematics setup file)")
+    task_path = path
+    if tasks_el.get("file"):
+        task_path = path.parent / tasks_el.get("file")
+        sub = _parse(task_path)
+        tasks_el = sub if sub.tag == "IKTaskSet" else sub.find(".//IKTaskSet")
+        if tasks_el is None:
+            raise SpecError(f"{task_path}: no IKTaskSet")
+    markers: dict[str, float] = {}
+    coords: dict[str, CoordinateTask] = {}
+    for el in tasks_el.iter("IKMarkerTask"):
+        markers[label_to_name(el.get("name", ""))] = _weight(el, task_path) if _flag(el, task_path) else 0.0
+    for el in tasks_el.iter("IKCoordinateTask"):
+        name, w = el.get("name", ""), _weight(el, task_path)
+        if not _flag(el, task_path) or w == 0:
+            continue
+        vt = (el.findtext("value_type") or "default_value").strip()
+        if vt not in ("default_value", "manual_value"):
+            raise SpecError(f"{task_path}: coordinate task {name!r}: value_type {vt!r} is not supported "
+                            "(default_value or manual_value)")
+        try:
+            value = float((el.findtext("value") or "0").strip())
+        except ValueError:
+            raise SpecError(f"{task_path}: coordinate task {name!r}: value is not a number") from None
+        coords[name] = CoordinateTask(w, vt, value)
+    if not markers and not coords:
+        raise SpecError(f"{task_path}: the IKTaskSet has no marker or coordinate task")
+    time_range = None
+    text = tool.findtext("time_range") if tool is not None else None
+    if text and len(text.split()) == 2:
+        try:
+            a, b = (float(x) for x in text.split())
+            time_range = (a, b)
+        except ValueError:
+            pass
+    get = (lambda tag: (tool.findtext(tag) or "").strip() or None) if tool is not None else (lambda tag: None)
+    return IKSetup(str(path), markers, coords, get("model_file"), get("marker_file"), time_range)
+
+
+def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01) -> tuple[Model, dict[str, float], list[str]]:
+    """The model with marker noise ``scale / √w`` (unused markers dropped) and a ``<coord>_task`` goniometer per
+    coordinate task; returns it, the task readings (column -> constant value) and notes for the summary."""
+    raw = copy.deepcopy(model.raw)
+    if not raw.get("segments"):
+        raise SpecError(f"{setup.source}: --ik-setup needs a model built from a spec (TOML or .osim)")
+    notes: list[str] = []
+    kept, dropped = [], []
+    for s in raw.get("sensors", []):
+        if s.get("type") != "marker":
+            kept.append(s)
+            continue
+        w = setup.marker_weights.get(s["name"], 0.0)
+        if w > 0:
+            s["noise"] = scale / float(np.sqrt(w))
+            kept.append(s)
+        else:
+            dropped.append(s["name"])
+    if dropped:
+        notes.append(f"{setup.source}: {len(dropped)} marker(s) without an applied task of weight > 0 are not used: "
+                     + ", ".join(dropped))
+    unknown = sorted(set(setup.marker_weights) - {s["name"] for s in raw.get("sensors", [])})
+    if unknown:
+        notes.append(f"{setup.source}: marker task(s) for markers the model does not have: {', '.join(unknown)}")
+    owner = {}
+    for seg in raw["segments"]:
+        for i, c in enumerate(seg.get("coords", []) or []):
+            init = seg.get("initial", 0.0)
+            owner[c] = (seg["name"], float(init[i] if isinstance(init, list) else init))
+    readings: dict[str, float] = {}
+    skipped = []
+    for c, task in setup.coordinate_tasks.items():
+        if c not in owner:
+            skipped.append(c)  # locked (a constant in the model) or not in the model
+            continue
+        seg, default = owner[c]
+        name = f"{c}_task"
+        kept.append({"name": name, "type": "goniometer", "joint": seg, "coord": c,
+                     "noise": scale / float(np.sqrt(task.weight))})
+        readings[f"{name}.angle"] = default if task.value_type == "default_value" else task.value
+    if skipped:
+        notes.append(f"{setup.source}: coordinate task(s) for coordinates the model does not estimate (locked or "
+                     f"absent): {', '.join(skipped)}")
+    raw["sensors"] = kept
+    return load_model(raw), readings, notes
+
+
+def task_readings(time: np.ndarray, readings: dict[str, float]) -> Recording:
+    """The coordinate tasks' pseudo-readings at every time of the trial."""
+    cols = list(readings)
+    values = np.tile(np.array([readings[c] for c in cols], dtype=float), (len(time), 1))
+    return Recording(np.asarray(time, dtype=float), cols, values, "--ik-setup coordinate tasks")
