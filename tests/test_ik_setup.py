@@ -77,10 +77,16 @@ def _marker_rms_per_frame(res, trc_path, frames):
     return np.sqrt(np.mean(np.stack(out, 1), 1))
 
 
-def test_gait2354_calibration_off_matches_opensim_ik():
+@pytest.fixture(scope="module")
+def g2354():
     trc = shared(G, "subject01_walk1.trc")
     res = estimate(shared(G, "subject01_simbody.osim"), trc, calibration="off",
                    ik_setup=shared(G, "subject01_Setup_IK.xml"))
+    return res, trc
+
+
+def test_gait2354_calibration_off_matches_opensim_ik(g2354):
+    res, trc = g2354
     ref = read_sto(shared(G, "subject01_walk1_ik_osim46.mot"))
     assert ref.in_degrees
     win = np.flatnonzero((res.time >= ref.time[0] - 1e-9) & (res.time <= ref.time[-1] + 1e-9))
@@ -101,6 +107,22 @@ def test_gait2354_calibration_off_matches_opensim_ik():
     ours = _marker_rms_per_frame(res, trc, win)
     theirs = read_sto(shared(G, "subject01_walk1_ik_marker_errors.sto")).column("marker_error_RMS")
     assert np.mean(ours) <= 1.01 * np.mean(theirs), (np.mean(ours), np.mean(theirs))
+
+
+def test_the_ik_mot_has_every_opensim_coordinate_in_degrees(g2354, tmp_path):
+    res, _ = g2354
+    written = res.write(tmp_path)
+    mot = tmp_path / "subject01_walk1_ik.mot"
+    assert mot in written
+    sto = read_sto(mot)
+    ref = read_sto(shared(G, "subject01_walk1_ik_osim46.mot"))
+    assert sto.columns == ref.columns and sto.in_degrees  # OpenSim's names and order, all 23
+    np.testing.assert_allclose(sto.column("knee_angle_r"), np.degrees(res.value("tibia_r.knee_angle_r")), atol=1e-7)
+    np.testing.assert_allclose(sto.column("pelvis_ty"), res.value("pelvis.pelvis_ty"), atol=1e-8)  # metres
+    np.testing.assert_allclose(sto.column("mtp_angle_r"), 0.0)  # locked: its default
+    opensim = pytest.importorskip("opensim")
+    table = opensim.TimeSeriesTable(str(mot))
+    assert table.getNumRows() == len(res.time) and table.getNumColumns() == 23
 
 
 def test_cli_ik_setup_and_its_errors(tmp_path):

@@ -54,6 +54,7 @@ class Result:
     output: FilterOutput
     method: str
     notes: tuple[str, ...] = ()  # from reading and binding the recordings (ignored labels, absent markers)
+    trial: str = "trial"  # the first recording file's stem: names <trial>_ik.mot for OpenSim models
 
     @property
     def time(self) -> np.ndarray:
@@ -141,13 +142,41 @@ class Result:
         return e, sd
 
     def write(self, out: str | Path) -> list[Path]:
-        """Write ``states.csv``, ``results.nc`` and ``summary.json`` into ``out``."""
+        """Write ``states.csv``, ``results.nc`` and ``summary.json`` into ``out`` (and, for a model read from an
+        ``.osim`` file, ``<trial>_ik.mot``)."""
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         write_states_csv(out / "states.csv", self.time, self.names, self.output.mean, self.output.std)
         write_netcdf(out / "results.nc", self.dataset)
         write_summary(out / "summary.json", self.summary)
-        return [out / "states.csv", out / "results.nc", out / "summary.json"]
+        written = [out / "states.csv", out / "results.nc", out / "summary.json"]
+        if str(self.model.source).lower().endswith(".osim"):
+            written.append(self.write_mot(out / f"{self.trial}_ik.mot"))
+        return written
+
+    def write_mot(self, path: str | Path) -> Path:
+        """The coordinates as OpenSim writes IK results: every coordinate of the ``.osim`` model, under its
+        OpenSim name, rotations in degrees, translations in metres; locked coordinates at their default,
+        coupled ones from their coupler."""
+        from .io.osim import coordinate_values, read_osim
+        from .io.sto import write_mot
+
+        osim = read_osim(self.model.source)
+        body = self.model.body
+        q = {}
+        for name in body.coord_names:
+            seg, coord = name.split(".", 1)
+            if coord in {c.name for c in osim.coordinates}:
+                q[coord] = self.value(name)
+        values = coordinate_values(osim, q)
+        cols, data = [], []
+        for c in osim.coordinates:
+            v = np.broadcast_to(values[c.name], self.time.shape).astype(float)
+            cols.append(c.name)
+            data.append(v if c.motion_type == "translational" else np.degrees(v))
+        path = Path(path)
+        write_mot(path, self.time, cols, np.stack(data, 1), name="Coordinates", in_degrees=True)
+        return path
 
 
 def load_model(source: str | Path | dict) -> Model:
@@ -220,7 +249,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     readings = bind(model, rec, notes)
     run = run_smoother if method == "smoother" else run_filter
     out = run(model.body, model.sensors, rec.time, readings, options, progress)
-    return Result(model, out, method, tuple(notes))
+    trial = Path(str(paths[0])).name.split(".")[0] if paths else "trial"
+    return Result(model, out, method, tuple(notes), trial)
 
 
 def _recording_table(config: str | Path) -> dict:

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..model.spec import SpecError
-from ..sensors.registry import Model, load_model
+from ..model.spec import SpecError, parse_spec
+from ..sensors.registry import Model, build_model
 from .markers import label_to_name
 from .recording import Recording
 
@@ -166,7 +166,7 @@ def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01) -> tuple[M
         notes.append(f"{setup.source}: coordinate task(s) for coordinates the model does not estimate (locked or "
                      f"absent): {', '.join(skipped)}")
     raw["sensors"] = kept
-    return load_model(raw), readings, notes
+    return build_model(parse_spec(raw, source=model.source)), readings, notes
 
 
 def task_readings(time: np.ndarray, readings: dict[str, float]) -> Recording:
