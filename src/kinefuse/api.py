@@ -211,7 +211,8 @@ def load_options(model: Model, config: str | Path | None = None, calibration: st
 def estimate(model: Model | str | Path, *recordings: Recording | str | Path, method: Method = "filter",
              options: EstimationOptions | None = None, config: str | Path | None = None,
              calibration: str | None = None, progress: Callable[[int, int], None] | None = None,
-             lab_axes: Sequence[str] | None = None, ik_setup: str | Path | None = None) -> Result:
+             lab_axes: Sequence[str] | None = None, ik_setup: str | Path | None = None,
+             static: str | Path | Recording | None = None) -> Result:
     """Estimate the movement (and calibration) in ``recordings`` with ``model``.
 
     ``model``: a :class:`Model`, a TOML path or a built-in name; ``recordings``: Recording objects or paths
@@ -219,6 +220,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     ``("x", "z", "-y")`` for a Z-up lab and a Y-up model; default: a ``[recording] lab_axes`` entry of the
     ``config`` file, else the file's axes as they are). ``ik_setup``: an OpenSim IK setup XML whose marker
     weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`).
+    ``static``: a static trial (the subject standing still) estimated first, by the smoother; the movement
+    trial starts from its posterior calibration (means and their full covariance).
     Raises :class:`SpecError` for bad input.
     """
     if not isinstance(model, Model):
@@ -248,9 +251,32 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
             rec = merge([rec, task_readings(rec.time, tasks)])
     readings = bind(model, rec, notes)
     run = run_smoother if method == "smoother" else run_filter
-    out = run(model.body, model.sensors, rec.time, readings, options, progress)
+    params_prior = None
+    if static is not None:
+        srec = static if isinstance(static, Recording) else read_recordings([static], lab_axes)
+        if ik_setup is not None and tasks:
+            srec = merge([srec, task_readings(srec.time, tasks)])
+        # the static trial is offline whatever the method: the smoother (the filter grows overconfident on
+        # the weakly determined placements of a trial that repeats one pose)
+        s_out = run_smoother(model.body, model.sensors, srec.time, bind(model, srec, notes), options)
+        if s_out.started_frame < 0:
+            raise SpecError(f"{srec.source}: --static: no frame of the static trial determines every coordinate; "
+                            "its calibration cannot be used")
+        X, P = s_out.final
+        layout = s_out.layout
+        params_prior = (X[layout.beta].copy(), P[layout.beta, layout.beta].copy())
+        rms = _marker_rms(s_out, model)
+        notes.append(f"calibration from the static trial {srec.source} ({len(srec.time)} frames"
+                     + (f", marker RMS {rms:.4g} m)" if rms is not None else ")"))
+    out = run(model.body, model.sensors, rec.time, readings, options, progress, params_prior=params_prior)
     trial = Path(str(paths[0])).name.split(".")[0] if paths else "trial"
     return Result(model, out, method, tuple(notes), trial)
+
+
+def _marker_rms(out: FilterOutput, model: Model) -> float | None:
+    markers = [s.name for s in model.sensors if s.kind == "marker"]
+    n = sum(out.residual_count[m] for m in markers)
+    return float(np.sqrt(sum(out.residual_sq[m] for m in markers) / n)) if n else None
 
 
 def _recording_table(config: str | Path) -> dict:

@@ -148,6 +148,8 @@ def estimate(
     calibration: Optional[str] = typer.Option(None, help="all | sensors | off (default: the options' value, all)"),
     ik_setup: Optional[Path] = typer.Option(None, help="an OpenSim IK setup XML: marker weights become noise, "
                                                        "coordinate tasks priors"),
+    static: Optional[Path] = typer.Option(None, help="a static trial: its calibration is estimated first and the "
+                                                     "movement trial starts from it"),
 ) -> None:
     """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""
     from .api import estimate as run
@@ -158,7 +160,7 @@ def estimate(
             raise SpecError(f"--method: must be filter or smoother, got {method!r}")
         with _progress() as bar:
             res = run(model, *recordings, method=method, config=config, calibration=calibration, progress=bar,
-                      ik_setup=ik_setup)
+                      ik_setup=ik_setup, static=static)
         written = res.write(out)
     except SpecError as e:
         _fail(str(e))

@@ -62,6 +62,7 @@ class FilterOutput:
     warnings: tuple[str, ...] = ()
     events: tuple[dict, ...] = field(default_factory=tuple)
     rejected: dict[str, int] = field(default_factory=dict)  # sensor -> readings rejected as outliers
+    final: tuple[np.ndarray, np.ndarray] | None = None  # (X, P) at the last frame (state coordinates)
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,7 +87,11 @@ def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOpt
     return StateLayout(body, sensors, params, N, G, tuple(desc))
 
 
-def initial_state(layout: StateLayout, options: EstimationOptions) -> tuple[np.ndarray, np.ndarray]:
+def initial_state(layout: StateLayout, options: EstimationOptions,
+                  params_prior: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The first frame's prior: coordinates from the model, rates and accelerations from the options, the
+    parameters ``β ~ N(0, I)`` (their whitened prior) or ``params_prior = (β, P_ββ)`` (e.g. the posterior of a
+    static trial with the same layout)."""
     body, n = layout.body, layout.n
     X = np.zeros(layout.size)
     X[:n] = body.initial
@@ -96,7 +101,14 @@ def initial_state(layout: StateLayout, options: EstimationOptions) -> tuple[np.n
         np.full(n, options.initial_acc_std**2),
         np.ones(layout.nparams),
     ])
-    return X, np.diag(var)
+    P = np.diag(var)
+    if params_prior is not None and layout.nparams:
+        beta, Pbb = params_prior
+        if beta.shape != (layout.nparams,) or Pbb.shape != (layout.nparams, layout.nparams):
+            raise ValueError("params_prior: shapes do not match the layout")
+        X[layout.beta] = beta
+        P[layout.beta, layout.beta] = Pbb
+    return X, P
 
 
 class _Frame:
@@ -168,12 +180,13 @@ def run_filter(
     body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, readings: list[np.ndarray],
     options: EstimationOptions = EstimationOptions(), progress: Progress | None = None,
     layout: StateLayout | None = None, trace: list | None = None,
+    params_prior: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> FilterOutput:
     """The filter over ``time`` (T,) and ``readings`` (one ``(T, dim)`` array per sensor, NaN where missing).
 
     ``trace``: if a list, one :class:`FrameTrace` per frame is appended (what the smoother needs to re-run the
     frame: the readings used after gating, whether the parameters were estimated, a re-initialisation, the
-    Grassia flips, and the posterior mean).
+    Grassia flips, and the posterior mean). ``params_prior``: see :func:`initial_state`.
     """
     time = np.asarray(time, dtype=float)
     T = len(time)
@@ -203,7 +216,7 @@ def run_filter(
         rblocks = rotation_blocks(layout)
         jerk_var = jerk_variances(layout, options.jerk_std)
         beta_rate = beta_drift_rate(layout)
-        X0, P0 = initial_state(layout, options)
+        X0, P0 = initial_state(layout, options, params_prior)
         X, P = X0, P0
         started = layout.nparams == 0
         started_frame = 0 if started else -1
@@ -310,7 +323,8 @@ def run_filter(
     if started_frame < 0 and layout.nparams:
         warnings.append("no frame's readings determined every coordinate: the parameters were never estimated")
     return FilterOutput(time, names, mean, std, layout, iterations, tuple(status), nis, dof, res_sq, res_n,
-                        inn_sq, started_frame, seconds, ball_cov, tuple(warnings), tuple(events), rejected)
+                        inn_sq, started_frame, seconds, ball_cov, tuple(warnings), tuple(events), rejected,
+                        (X, P))
 
 
 def ball_blocks(body: Body) -> dict[str, np.ndarray]:

@@ -48,7 +48,8 @@ Progress = Callable[[int, int], None]
 
 def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, readings: list[np.ndarray],
                  options: EstimationOptions = EstimationOptions(), progress: Progress | None = None,
-                 layout: StateLayout | None = None) -> FilterOutput:
+                 layout: StateLayout | None = None,
+                 params_prior: tuple[np.ndarray, np.ndarray] | None = None) -> FilterOutput:
     time = np.asarray(time, dtype=float)
     T = len(time)
     with threadpool_limits(1):
@@ -70,13 +71,13 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
 
         trace: list[FrameTrace] = []
         flt = run_filter(body, sensors, time, readings, options, (lambda d, t: tick()) if progress else None,
-                         layout, trace)
+                         layout, trace, params_prior)
         t_start = _time.perf_counter()
         rblocks = rotation_blocks(layout)
         nominal, parity = _unwrap(layout, trace, rblocks)
         frames = [_Frame(layout, [(i, readings[i][k]) for i in tr.used], tr.use_params)
                   for k, tr in enumerate(trace)]
-        ctx = _Context(layout, time, trace, frames, options)
+        ctx = _Context(layout, time, trace, frames, options, params_prior)
         changes: list[float] = []
         for _ in range(passes):
             fwd = ctx.forward(nominal, tick)
@@ -111,7 +112,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
     # iterations: the filter's LM iterations per frame (the smoother's passes are in `events`)
     return FilterOutput(time, names, mean, std, layout, flt.iterations, status, fwd.nis, fwd.dof,
                         res_sq, res_n, fwd.innovation_sq, flt.started_frame, seconds, ball_cov,
-                        tuple(warnings), events, dict(flt.rejected))
+                        tuple(warnings), events, dict(flt.rejected), (fwd.X[-1].copy(), fwd.P[-1].copy()))
 
 
 # --------------------------------------------------------------------------------------------- internals
@@ -170,11 +171,11 @@ class _Forward:
 
 class _Context:
     def __init__(self, layout: StateLayout, time: np.ndarray, trace: list[FrameTrace], frames: list[_Frame],
-                 options: EstimationOptions):
+                 options: EstimationOptions, params_prior=None):
         self.layout, self.time, self.trace, self.frames, self.options = layout, time, trace, frames, options
         self.jerk_var = jerk_variances(layout, options.jerk_std)
         self.beta_rate = beta_drift_rate(layout)
-        self.X0, self.P0 = initial_state(layout, options)
+        self.X0, self.P0 = initial_state(layout, options, params_prior)
         self.groups = [residual_groups(s) for s in layout.sensors]
 
     # the transition into frame k: X_k = A X_{k-1} + w (or, at a re-initialisation, the kinematic prior)
