@@ -114,6 +114,7 @@ def test_the_ik_mot_has_every_opensim_coordinate_in_degrees(g2354, tmp_path):
     written = res.write(tmp_path)
     mot = tmp_path / "subject01_walk1_ik.mot"
     assert mot in written
+    assert not any(p.suffix == ".osim" for p in written)  # nothing calibrated: no model to write back
     sto = read_sto(mot)
     ref = read_sto(shared(G, "subject01_walk1_ik_osim46.mot"))
     assert sto.columns == ref.columns and sto.in_degrees  # OpenSim's names and order, all 23
@@ -123,6 +124,16 @@ def test_the_ik_mot_has_every_opensim_coordinate_in_degrees(g2354, tmp_path):
     opensim = pytest.importorskip("opensim")
     table = opensim.TimeSeriesTable(str(mot))
     assert table.getNumRows() == len(res.time) and table.getNumColumns() == 23
+
+
+def test_a_calibrated_osim_model_is_written_back(tmp_path):
+    res = estimate(shared("arm26_smoke", "arm26.osim"), shared("arm26_smoke", "arm26_elbow_flex.trc"))
+    written = res.write(tmp_path)
+    assert tmp_path / "arm26_kinefuse.osim" in written and tmp_path / "arm26_elbow_flex_ik.mot" in written
+    back = load_model(tmp_path / "arm26_kinefuse.osim")
+    for s in back.sensors:  # its marker placements are the estimate's last frame
+        est = [res.value(f"{s.name}.position.{c}")[-1] for c in "xyz"]
+        np.testing.assert_allclose(s.mean[:3], est, atol=1e-12)
 
 
 def test_cli_ik_setup_and_its_errors(tmp_path):

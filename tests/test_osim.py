@@ -33,18 +33,9 @@ from kinefuse.io.osim import (
     read_osim,
 )
 from kinefuse.model.spec import SpecError
+from osim_xml import DATA, MODELS
+from osim_xml import coord as _coord, pof as _pof, vec as _vec, vec3 as _vec3
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-MODELS = {
-    "gait2354": "gait2354_walk/gait2354_simbody.osim",
-    "gait2354_subject01": "gait2354_walk/subject01_simbody.osim",
-    "gait10dof": "gait10dof_walk/gait10dof18musc.osim",
-    "gait10dof_subject01": "gait10dof_walk/subject01.osim",
-    "rajagopal_walk": "rajagopal_walk/subject_walk_scaled.osim",
-    "arm26": "arm26_smoke/arm26.osim",
-    "rajagopal_opensense": "opensense_imu/Rajagopal2015_opensense.osim",
-}
 # (bodies without ground, joints, coordinates, markers, couplers, OpenSimDocument Version), as OpenSim 4.6 reports
 COUNTS = {
     "gait2354": (12, 12, 23, 0, 0, 40000),
@@ -75,18 +66,7 @@ def _opensim():
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _vec(v) -> str:
-    return " ".join(repr(float(x)) for x in v)
 
-
-def _coord(name: str, default: float = 0.0, rng=(-1.5, 1.5), locked: bool = False) -> str:
-    return (f'<Coordinate name="{name}"><default_value>{default}</default_value><range>{rng[0]} {rng[1]}</range>'
-            f"<clamped>false</clamped><locked>{str(locked).lower()}</locked></Coordinate>")
-
-
-def _pof(name: str, parent: str, t, o) -> str:
-    return (f'<PhysicalOffsetFrame name="{name}"><socket_parent>{parent}</socket_parent>'
-            f"<translation>{_vec(t)}</translation><orientation>{_vec(o)}</orientation></PhysicalOffsetFrame>")
 
 
 def _body4(name: str, comps: str = "") -> str:
@@ -659,9 +639,6 @@ def test_coordinates_match_opensim(key, synthetic):
         assert mc.motion_type == types[c.getMotionType()]
         assert mc.joint == c.getJoint().getName()
 
-
-def _vec3(v) -> np.ndarray:
-    return np.array([v.get(k) for k in range(3)])
 
 
 @pytest.mark.parametrize("key", list(MODELS) + ["rich_v4", "legacy_v3"])

@@ -38,17 +38,12 @@ from kinefuse.io.sto import read_sto
 from kinefuse.model.kinematics import forward
 from kinefuse.model.spec import SpecError, load_spec
 from kinefuse.api import load_model
+from osim_xml import DATA
+from osim_xml import MODELS as ALL_MODELS
+from osim_xml import coord as _coord, pof as _pof, vec as _vec, vec3 as _vec3
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-MODELS = {
-    "gait2354": "gait2354_walk/gait2354_simbody.osim",
-    "gait2354_subject01": "gait2354_walk/subject01_simbody.osim",
-    "gait10dof": "gait10dof_walk/gait10dof18musc.osim",
-    "gait10dof_subject01": "gait10dof_walk/subject01.osim",
-    "rajagopal_walk": "rajagopal_walk/subject_walk_scaled.osim",
-    "arm26": "arm26_smoke/arm26.osim",
-}
+# Rajagopal's OpenSense model has no markers, so every body is kept and its patella coupler crosses joints
+MODELS = {k: v for k, v in ALL_MODELS.items() if k != "rajagopal_opensense"}
 ARM26 = "arm26_smoke"
 
 
@@ -64,18 +59,7 @@ def _data(rel: str) -> Path:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _vec(v) -> str:
-    return " ".join(repr(float(x)) for x in v)
 
-
-def _coord(name: str, default: float = 0.0, rng=(-1.5, 1.5), locked: bool = False) -> str:
-    return (f'<Coordinate name="{name}"><default_value>{default}</default_value><range>{rng[0]} {rng[1]}</range>'
-            f"<clamped>false</clamped><locked>{str(locked).lower()}</locked></Coordinate>")
-
-
-def _pof(name: str, parent: str, t, o) -> str:
-    return (f'<PhysicalOffsetFrame name="{name}"><socket_parent>{parent}</socket_parent>'
-            f"<translation>{_vec(t)}</translation><orientation>{_vec(o)}</orientation></PhysicalOffsetFrame>")
 
 
 def _body(name: str) -> str:
@@ -190,9 +174,6 @@ KEYS = list(MODELS) + ["synthetic"]
 # the oracle (OpenSim)
 # ----------------------------------------------------------------------------------------------------------
 
-
-def _vec3(v) -> np.ndarray:
-    return np.array([v.get(k) for k in range(3)])
 
 
 def kinefuse_coordinates(model, values: dict[str, np.ndarray]) -> np.ndarray:

@@ -142,8 +142,9 @@ class Result:
         return e, sd
 
     def write(self, out: str | Path) -> list[Path]:
-        """Write ``states.csv``, ``results.nc`` and ``summary.json`` into ``out`` (and, for a model read from an
-        ``.osim`` file, ``<trial>_ik.mot``)."""
+        """Write ``states.csv``, ``results.nc`` and ``summary.json`` into ``out``; for a model read from an
+        ``.osim`` file also ``<trial>_ik.mot`` and, when anything was calibrated, ``<model>_kinefuse.osim`` (the
+        model with the estimated segment offsets and marker placements of the last frame)."""
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         write_states_csv(out / "states.csv", self.time, self.names, self.output.mean, self.output.std)
@@ -152,6 +153,10 @@ class Result:
         written = [out / "states.csv", out / "results.nc", out / "summary.json"]
         if str(self.model.source).lower().endswith(".osim"):
             written.append(self.write_mot(out / f"{self.trial}_ik.mot"))
+            if len(self.output.layout.params.names):  # something was calibrated: the model as estimated
+                from .io.osim_write import write_estimated_osim
+
+                written.append(write_estimated_osim(self, out / f"{Path(self.model.source).stem}_kinefuse.osim"))
         return written
 
     def write_mot(self, path: str | Path) -> Path:

@@ -244,7 +244,7 @@ class _Context:
     def backward(self, fw: _Forward, nominal: np.ndarray, tick, out) -> tuple[np.ndarray, float]:
         """The RTS pass: smoothed means (and, with ``out``, the reported values, stds and ball covariances);
         returns them and the largest move from ``nominal`` in posterior stds."""
-        L, T = self.layout, len(self.time)
+        T = len(self.time)
         xs = np.empty_like(fw.X)
         xs[-1], Ps, Ds = fw.X[-1], fw.P[-1], fw.D[-1]
         change = _move(xs[-1], nominal[-1], Ps)

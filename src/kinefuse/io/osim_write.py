@@ -20,12 +20,17 @@ M; ``X_BM = (R_BM, p_BM)`` is that frame in the body B):
     marker, another offset frame, any other ``socket_*`` naming it), that frame is left alone and a new
     ``PhysicalOffsetFrame`` (on the body, same orientation) is added to the joint's ``<frames>``, the joint's
     socket then naming it. (Every shared model has each joint owning its parent-side frame, on a body.)
-  - OpenSim 3.x layout: the joint's ``<location_in_parent>``.
+  - OpenSim 3.x layout: the joint's ``<location_in_parent>`` (added where the joint has none). kinefuse reads it
+    back exactly; OpenSim 4.6, updating a 3.x file when it loads it, rounds ``<location_in_parent>`` to 6
+    significant digits (measured: marker positions off by up to 5e-7 m). Save such a model in OpenSim 4 layout
+    (OpenSim's ``Model.print``) before estimating to keep full precision there.
 
 * **Markers.** kinefuse's ``<sensor>.position`` ``x_M`` is the marker in its segment's frame; the body point is
   ``x_B = R_BM x_M + p_BM`` (again written as ``x_B + R_BM (x_M − x_M₀)``). The marker's ``<location>`` is in the
   frame its ``socket_parent_frame`` names: ``x_B`` for a body, ``R_BQᵀ (x_B − p_BQ)`` for an offset frame Q
-  (3.x: the ``<body>``'s frame). A marker sensor is ``label_to_name`` of the OpenSim marker name.
+  (3.x: the ``<body>``'s frame); a marker without ``<location>`` gets one. A marker sensor is
+  ``label_to_name`` of the OpenSim marker name. Offset frames that markers sit on are never moved (a joint frame
+  a marker also uses gets a new frame, above), so no other marker moves with an edited joint.
 
 * Only the components the estimation estimated change (others keep their text byte for byte; an estimated vector
   equal to the file's value bit for bit is not rewritten either). kinefuse reports a combination the data cannot

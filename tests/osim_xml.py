@@ -1,0 +1,39 @@
+"""Helpers shared by the .osim tests: pieces of OpenSim 4 XML for synthetic models, and a Vec3 reader."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def vec(v) -> str:
+    """A vector as OpenSim writes it (space-separated, full precision)."""
+    return " ".join(repr(float(x)) for x in v)
+
+
+def coord(name: str, default: float = 0.0, rng=(-1.5, 1.5), locked: bool = False) -> str:
+    return (f'<Coordinate name="{name}"><default_value>{default}</default_value><range>{rng[0]} {rng[1]}</range>'
+            f"<clamped>false</clamped><locked>{str(locked).lower()}</locked></Coordinate>")
+
+
+def pof(name: str, parent: str, t, o) -> str:
+    """A PhysicalOffsetFrame on ``parent`` at translation ``t``, orientation ``o`` (body-fixed XYZ)."""
+    return (f'<PhysicalOffsetFrame name="{name}"><socket_parent>{parent}</socket_parent>'
+            f"<translation>{vec(t)}</translation><orientation>{vec(o)}</orientation></PhysicalOffsetFrame>")
+
+
+def vec3(v) -> np.ndarray:
+    """An OpenSim Vec3 (from the bindings) as a numpy array."""
+    return np.array([v.get(k) for k in range(3)])
+
+
+#: The shared data folder and the OpenSim models in it (../shared/data; tests skip when it is absent).
+DATA = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data"
+MODELS = {
+    "gait2354": "gait2354_walk/gait2354_simbody.osim",
+    "gait2354_subject01": "gait2354_walk/subject01_simbody.osim",
+    "gait10dof": "gait10dof_walk/gait10dof18musc.osim",
+    "gait10dof_subject01": "gait10dof_walk/subject01.osim",
+    "rajagopal_walk": "rajagopal_walk/subject_walk_scaled.osim",
+    "arm26": "arm26_smoke/arm26.osim",
+    "rajagopal_opensense": "opensense_imu/Rajagopal2015_opensense.osim",
+}
