@@ -25,6 +25,30 @@ def shared(*parts: str) -> Path:
     return path
 
 
+_WRITER = """
+import json, sys
+import numpy as np
+import ezc3d
+a = np.load(sys.argv[1])
+o = json.loads(sys.argv[2])
+c = ezc3d.c3d()
+c["parameters"]["POINT"]["RATE"]["value"] = np.array([float(o["rate"])])
+c["parameters"]["POINT"]["LABELS"]["value"] = list(o["labels"])
+if o["units"] is not None:
+    c["parameters"]["POINT"]["UNITS"]["value"] = [o["units"]]
+xyz = a["xyz"]
+pts = np.ones((4, xyz.shape[1], xyz.shape[0]))
+pts[:3] = np.transpose(xyz, (2, 1, 0))
+c["data"]["points"] = pts
+if "residuals" in a:
+    c["data"]["meta_points"] = {"residuals": np.transpose(a["residuals"])[None, :, :].astype(np.float64)}
+c["header"]["points"]["first_frame"] = o["first_frame"] - 1  # ezc3d counts from 0
+for label, context, minutes, seconds in o["events"]:
+    c.add_event([minutes, seconds], context=context, label=label)
+c.write(o["path"])
+"""
+
+
 def write_c3d(
     path: Path,
     labels: list[str],
@@ -37,21 +61,26 @@ def write_c3d(
     events: tuple[tuple[str, str, float, float], ...] = (),
 ) -> Path:
     """Write ``xyz`` ``(T, M, 3)`` (in ``units``) as a C3D with ezc3d; ``first_frame`` 1-based as in the file;
-    ``events`` as ``(label, context, minutes, seconds)``."""
-    c = ezc3d.c3d()
-    c["parameters"]["POINT"]["RATE"]["value"] = np.array([float(rate)])
-    c["parameters"]["POINT"]["LABELS"]["value"] = list(labels)
-    if units is not None:
-        c["parameters"]["POINT"]["UNITS"]["value"] = [units]
-    pts = np.ones((4, xyz.shape[1], xyz.shape[0]))
-    pts[:3] = np.transpose(xyz, (2, 1, 0))
-    c["data"]["points"] = pts
+    ``events`` as ``(label, context, minutes, seconds)``.
+
+    In a child process: ezc3d's writer and OpenSim (which other tests in the same session import) are SWIG
+    modules whose std::vector wrappers collide, after which ezc3d's ``Parameter.set`` refuses its own vectors.
+    kinefuse itself never imports OpenSim and only reads C3D files."""
+    import json
+    import subprocess
+    import sys
+
+    arrays = {"xyz": np.asarray(xyz, dtype=np.float64)}
     if residuals is not None:
-        c["data"]["meta_points"] = {"residuals": np.transpose(residuals)[None, :, :].astype(np.float64)}
-    c["header"]["points"]["first_frame"] = first_frame - 1  # ezc3d counts from 0
-    for label, context, minutes, seconds in events:
-        c.add_event([minutes, seconds], context=context, label=label)
-    c.write(str(path))
+        arrays["residuals"] = np.asarray(residuals, dtype=np.float64)
+    npz = Path(str(path) + ".npz")
+    np.savez(npz, **arrays)
+    opts = {"rate": rate, "labels": list(labels), "units": units, "first_frame": first_frame,
+            "events": [list(e) for e in events], "path": str(path)}
+    proc = subprocess.run([sys.executable, "-c", _WRITER, str(npz), json.dumps(opts)], capture_output=True,
+                          text=True, timeout=120)
+    npz.unlink()
+    assert proc.returncode == 0, proc.stderr
     return path
 
 
