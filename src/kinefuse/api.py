@@ -101,9 +101,7 @@ class Result:
             "residual_rms": rms,
         }
         if markers:
-            sq = sum(o.residual_sq[m] for m in markers)
-            n = sum(o.residual_count[m] for m in markers)
-            summary["marker_rms"] = float(np.sqrt(sq / n)) if n else None
+            summary["marker_rms"] = _marker_rms(o, self.model)
         used = o.dof > 0
         nis_per = o.nis[used] / o.dof[used]
         summary["consistency"] = {
@@ -220,8 +218,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
              static: str | Path | Recording | None = None) -> Result:
     """Estimate the movement (and calibration) in ``recordings`` with ``model``.
 
-    ``model``: a :class:`Model`, a TOML path or a built-in name; ``recordings``: Recording objects or paths
-    (CSV, TRC, C3D), fused on one timeline. ``lab_axes`` turns marker files' lab axes into the model's (e.g.
+    ``model``: a :class:`Model`, a TOML path, a built-in name or an OpenSim ``.osim`` file; ``recordings``:
+    Recording objects or paths (CSV, TRC, C3D, OpenSense ``.sto``, ``*.map.toml``), fused on one timeline. ``lab_axes`` turns marker files' lab axes into the model's (e.g.
     ``("x", "z", "-y")`` for a Z-up lab and a Y-up model; default: a ``[recording] lab_axes`` entry of the
     ``config`` file, else the file's axes as they are). ``ik_setup``: an OpenSim IK setup XML whose marker
     weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`).
