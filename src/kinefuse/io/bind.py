@@ -91,7 +91,8 @@ def bind(model: Model, recording: Recording, notes: list[str] | None = None) -> 
         extra = [c for c in extra if c not in recording.ignorable]
         absent = [s.name for s in model.sensors
                   if s.kind == "marker" and not any(c in have for c in s.columns)]
-        missing = [c for c in missing if c.rsplit(".", 1)[0] not in set(absent)]
+        absent_set = set(absent)
+        missing = [c for c in missing if c.rsplit(".", 1)[0] not in absent_set]
         if ignored:
             labels = list(dict.fromkeys(c.rsplit(".", 1)[0] for c in ignored))
             lenient.append(f"{recording.source}: {len(labels)} marker(s) match no sensor of {model.body.name} "

@@ -20,7 +20,7 @@ import numpy as np
 from ..model.spec import SpecError
 from .recording import Recording
 
-__all__ = ["label_to_name", "marker_recording", "lab_rotation", "MARKER_COMPONENTS", "UNIT_SCALE"]
+__all__ = ["MARKER_COMPONENTS", "UNIT_SCALE", "lab_rotation", "label_to_name", "marker_recording", "unit_scale"]
 
 MARKER_COMPONENTS = ("x", "y", "z")
 
