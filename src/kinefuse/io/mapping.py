@@ -73,9 +73,9 @@ from typing import Any
 import numpy as np
 
 from ..model.spec import SpecError, read_toml
-from .recording import Recording, merge
+from .recording import Recording, _to_float, merge
 from .sto import read_sto
-from .xsens import XsensFile, _to_float, align_xsens, read_xsens
+from .xsens import _SHOWN, XsensFile, align_xsens, read_xsens
 
 __all__ = ["FORMATS", "UNITS", "read_mapping"]
 
@@ -406,7 +406,8 @@ def _csv_source(src: _Source) -> _Done:
     used = list(dict.fromkeys(wanted))
     pos = {j: k for k, j in enumerate(used)}
     table = np.char.strip(np.array([[row[j] for j in used] for row in rows], dtype=str))
-    data = _to_float(path, table, lines, [header[j] for j in used], [j + 1 for j in used])
+    data = _to_float(path, table, lines, [header[j] for j in used], [j + 1 for j in used], digit_separators=False,
+                     shown=_SHOWN)
     if time_j is not None:
         time = data[:, pos[time_j]].copy()
         _check_time(path, time, lines, time_j + 1, header[time_j])

@@ -164,27 +164,35 @@ def _parse_rows(path: Path, text: str) -> tuple[list[list[str]], list[int]]:
     return rows, lines
 
 
-def _to_float(path: Path, cells: np.ndarray, lines: list[int], names: Sequence[str]) -> np.ndarray:
-    """Vectorised string -> float64; blank cells become NaN; a non-numeric cell is a one-line error."""
-    stripped = np.char.strip(cells)
+def _to_float(path: Path, cells: np.ndarray, lines: Sequence[int], names: Sequence[str],
+              numbers: Sequence[int] | None = None, digit_separators: bool = True,
+              shown: int | None = None) -> np.ndarray:
+    """Vectorised string -> float64; blank cells become NaN; the first non-numeric cell in file order is a
+    one-line error naming its line, its column number (``numbers[j]``, default ``j + 1``) and ``names[j]``.
+
+    ``digit_separators=False`` refuses Python's ``1_000`` (which numpy reads as 1000); ``shown`` cuts the
+    quoted cell in the message to that many characters. Shared by the CSV, mapping and Xsens readers."""
+    stripped = np.char.strip(np.asarray(cells, dtype=str))
     if stripped.dtype.itemsize < 3 * np.dtype("U1").itemsize:
         stripped = stripped.astype("U3")
     stripped[stripped == ""] = "nan"
-    try:
-        return stripped.astype(np.float64)
-    except ValueError:
-        pass
-    for i in range(stripped.shape[0]):  # error path only: find the first bad cell in file order
+    if digit_separators or not np.any(np.char.find(stripped, "_") >= 0):
         try:
-            stripped[i].astype(np.float64)
+            return stripped.astype(np.float64)
         except ValueError:
-            for j, cell in enumerate(stripped[i]):
-                try:
-                    np.array(cell).astype(np.float64)
-                except ValueError:
-                    raise SpecError(
-                        f"{path}: line {lines[i]}, column {j + 1} ({names[j]!r}): not a number: {str(cell)!r}"
-                    ) from None
+            pass
+    for i in range(stripped.shape[0]):  # error path only: find the first bad cell in file order
+        for j, cell in enumerate(stripped[i]):
+            cell = str(cell)
+            try:
+                if not digit_separators and "_" in cell:
+                    raise ValueError
+                np.array(cell).astype(np.float64)
+            except ValueError:
+                col = numbers[j] if numbers is not None else j + 1
+                text = cell if shown is None else cell[:shown]
+                raise SpecError(f"{path}: line {lines[i]}, column {col} ({names[j]!r}): not a number: {text!r}"
+                                ) from None
     raise AssertionError("unreachable")  # pragma: no cover
 
 

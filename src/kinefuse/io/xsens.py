@@ -50,6 +50,7 @@ import numpy as np
 
 from ..model import rotations as rot
 from ..model.spec import SpecError
+from .recording import _to_float
 
 __all__ = ["COUNTER_MODULUS", "XsensFile", "align_xsens", "euler_zyx_to_quat", "matrix_to_quat", "read_xsens"]
 
@@ -266,7 +267,7 @@ def read_xsens(path: str | Path) -> XsensFile:
         raise SpecError(f"{path}: no data rows after the column names (line {hline})")
 
     table = np.char.strip(np.array(rows, dtype=str))
-    data = _to_float(path, table, line_no, names)
+    data = _to_float(path, table, line_no, names, digit_separators=False, shown=_SHOWN)
     return _build(path, header, where, names, data, line_no)
 
 
@@ -298,37 +299,6 @@ def _fast_body(lines: list[str], delim: str, ncols: int) -> np.ndarray | None:
     except Exception:  # noqa: BLE001 - any rejection: the careful path explains it
         return None
     return data if data.shape[1] == ncols else None
-
-
-def _to_float(path: Path, table: np.ndarray, line_no: Sequence[int], names: Sequence[str],
-              numbers: Sequence[int] | None = None) -> np.ndarray:
-    """Stripped string cells ``(R, C)`` -> float64; an empty cell is NaN. The first non-numeric cell in file order
-    is a one-line :class:`SpecError` naming the line, the column number (``numbers[j]``, default ``j + 1``) and
-    ``names[j]``. Python's digit separators (``1_000``, which numpy would accept) are refused."""
-    cells = np.asarray(table, dtype=str)
-    if cells.dtype.itemsize < 3 * np.dtype("U1").itemsize:
-        cells = cells.astype("U3")
-    else:
-        cells = cells.copy()
-    cells[cells == ""] = "nan"
-    if not np.any(np.char.find(cells, "_") >= 0):
-        try:
-            return cells.astype(np.float64)
-        except ValueError:
-            pass
-    out = np.empty(cells.shape, dtype=np.float64)
-    for r in range(cells.shape[0]):  # error path (or digit separators): cell by cell, in file order
-        for j in range(cells.shape[1]):
-            cell = str(cells[r, j])
-            try:
-                if "_" in cell:
-                    raise ValueError
-                out[r, j] = np.array(cell).astype(np.float64)
-            except ValueError:
-                col = numbers[j] if numbers is not None else j + 1
-                raise SpecError(f"{path}: line {line_no[r]}, column {col} ({names[j]!r}): not a number: "
-                                f"{cell[:_SHOWN]!r}") from None
-    return out
 
 
 def _unwrap(path: Path, raw: np.ndarray, line_no: list[int]) -> np.ndarray:
