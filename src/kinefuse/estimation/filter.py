@@ -167,6 +167,14 @@ def residual_groups(sensor: Sensor) -> list[tuple[str, slice]]:
     return [(sensor.name, slice(0, sensor.tangent_dim))]
 
 
+def group_rows(frame: _Frame, groups: list[list[tuple[str, slice]]]):
+    """``(key, rows)`` of every residual group (:func:`residual_groups`, one list per sensor) in the frame:
+    ``rows`` index the frame's residual vector."""
+    for i, rows in frame.rows:
+        for key, part in groups[i]:
+            yield key, np.arange(rows.start, rows.stop)[part]
+
+
 def determines_coordinates(layout: StateLayout, frame: _Frame, X: np.ndarray) -> bool:
     """Whether the frame's readings alone fix every coordinate (full column rank of ``∂r/∂θ``)."""
     if frame.m < layout.n:
@@ -304,14 +312,10 @@ def run_filter(
             status.append(res.status.name)
             nis[k], dof[k] = res.nis, frame.m
             if frame.m:
-                r_post = res.r
-                for (i, rows) in frame.rows:
-                    s = sensors[i]
-                    for key, part in groups[i]:
-                        sub = np.arange(rows.start, rows.stop)[part]
-                        res_sq[key] += float(np.sum((r_post[sub] * s.noise[part]) ** 2))
-                        res_n[key] += len(sub)
-                        inn_sq[key] += float(np.sum(res.innovation[sub] ** 2 / res.S_diag[sub]))
+                for key, sub in group_rows(frame, groups):
+                    res_sq[key] += float(np.sum((res.r[sub] * frame.noise[sub]) ** 2))
+                    res_n[key] += len(sub)
+                    inn_sq[key] += float(np.sum(res.innovation[sub] ** 2 / res.S_diag[sub]))
             report(layout, X, P, D, mean[k], std[k], balls, ball_cov, k)
             if progress is not None:
                 progress(k + 1, T)

@@ -33,8 +33,8 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.spec import SpecError
 from ..sensors.base import Sensor
-from .filter import FilterOutput, FrameTrace, _Frame, ball_blocks, build_layout, initial_state, report, \
-    residual_groups, run_filter
+from .filter import FilterOutput, FrameTrace, _Frame, ball_blocks, build_layout, group_rows, initial_state, \
+    report, residual_groups, run_filter
 from .layout import StateLayout
 from .options import EstimationOptions
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
@@ -74,7 +74,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
                          layout, trace, params_prior)
         t_start = _time.perf_counter()
         rblocks = rotation_blocks(layout)
-        nominal, parity = _unwrap(layout, trace, rblocks)
+        nominal = _unwrap(layout, trace, rblocks)
         frames = [_Frame(layout, [(i, readings[i][k]) for i in tr.used], tr.use_params)
                   for k, tr in enumerate(trace)]
         ctx = _Context(layout, time, trace, frames, options, params_prior)
@@ -132,12 +132,10 @@ def _block_flip(layout: StateLayout, X: np.ndarray, idx: np.ndarray, axis2: bool
     return X
 
 
-def _unwrap(layout: StateLayout, trace: list[FrameTrace], rblocks) -> tuple[np.ndarray, np.ndarray]:
-    """The filter's trajectory with its flips undone (continuous rotation vectors), and the flip parity of each
-    frame and block. Refuses rotations that come near the exponential map's singularity at 2π."""
-    T = len(trace)
+def _unwrap(layout: StateLayout, trace: list[FrameTrace], rblocks) -> np.ndarray:
+    """The filter's trajectory with its flips undone (continuous rotation vectors). Refuses rotations that come
+    near the exponential map's singularity at 2π."""
     nominal = np.stack([tr.X for tr in trace])
-    parity = np.zeros((T, len(rblocks)), bool)
     odd = np.zeros(len(rblocks), bool)
     for k, tr in enumerate(trace):
         for b, (name, idx, axis2) in enumerate(rblocks):
@@ -145,15 +143,14 @@ def _unwrap(layout: StateLayout, trace: list[FrameTrace], rblocks) -> tuple[np.n
                 nominal[k] = _block_flip(layout, nominal[k], idx, axis2)
             if name in tr.flipped:
                 odd[b] = not odd[b]
-        parity[k] = odd
-    for b, (name, idx, _) in enumerate(rblocks):
+    for name, idx, _ in rblocks:
         mag = np.linalg.norm(nominal[:, idx], axis=1)
         if mag.size and mag.max() > 1.8 * np.pi:
             k = int(np.argmax(mag))
             raise SpecError(f"--method smoother: {name} turns by {mag[k]:.2f} rad (frame {k}) from its reference "
                             "orientation, too close to a full turn for the smoother's continuous rotation vectors; "
                             "use --method filter")
-    return nominal, parity
+    return nominal
 
 
 class _Forward:
@@ -232,10 +229,8 @@ class _Context:
                     D = D - B.T @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
                 fw.nis[k], fw.dof[k] = float(w @ w), frame.m
                 Sd = np.diag(S)
-                for i, rows in frame.rows:
-                    for key, part in self.groups[i]:
-                        sub = np.arange(rows.start, rows.stop)[part]
-                        inn[key] += float(np.sum(nu[sub] ** 2 / Sd[sub]))
+                for key, sub in group_rows(frame, self.groups):
+                    inn[key] += float(np.sum(nu[sub] ** 2 / Sd[sub]))
             fw.X[k], fw.P[k], fw.D[k] = X, P, D
             tick()
         fw.innovation_sq = inn
@@ -282,12 +277,9 @@ class _Context:
             if not frame.m:
                 continue
             r, _ = frame.measure(xs[k])
-            for i, rows in frame.rows:
-                s = self.layout.sensors[i]
-                for key, part in self.groups[i]:
-                    sub = np.arange(rows.start, rows.stop)[part]
-                    res_sq[key] += float(np.sum((r[sub] * s.noise[part]) ** 2))
-                    res_n[key] += len(sub)
+            for key, sub in group_rows(frame, self.groups):
+                res_sq[key] += float(np.sum((r[sub] * frame.noise[sub]) ** 2))
+                res_n[key] += len(sub)
         return res_sq, res_n
 
 
