@@ -21,6 +21,17 @@ def pof(name: str, parent: str, t, o) -> str:
             f"<translation>{vec(t)}</translation><orientation>{vec(o)}</orientation></PhysicalOffsetFrame>")
 
 
+def joint(tag: str, name: str, parent: str, child: str, coords: list[str], r, extra: str = "",
+          parent_path: str | None = None) -> str:
+    """A joint owning its two offset frames (``<name>_p`` on the parent, ``<name>_c`` on the child), placed by
+    the draws ``r(0.2)``, ``r()`` (parent side) and ``r(0.1)``, ``r()`` (child side), in that order."""
+    pp = parent_path or ("/ground" if parent == "ground" else f"/bodyset/{parent}")
+    frames = pof(f"{name}_p", pp, r(0.2), r()) + pof(f"{name}_c", f"/bodyset/{child}", r(0.1), r())
+    return (f'<{tag} name="{name}"><socket_parent_frame>{name}_p</socket_parent_frame>'
+            f"<socket_child_frame>{name}_c</socket_child_frame><coordinates>{''.join(coords)}</coordinates>"
+            f"<frames>{frames}</frames>{extra}</{tag}>")
+
+
 def vec3(v) -> np.ndarray:
     """An OpenSim Vec3 (from the bindings) as a numpy array."""
     return np.array([v.get(k) for k in range(3)])

@@ -34,7 +34,7 @@ from kinefuse.io.osim import (
 )
 from kinefuse.model.spec import SpecError
 from osim_xml import DATA, MODELS
-from osim_xml import coord as _coord, pof as _pof, vec as _vec, vec3 as _vec3
+from osim_xml import coord as _coord, joint as _joint, pof as _pof, vec as _vec, vec3 as _vec3
 
 # (bodies without ground, joints, coordinates, markers, couplers, OpenSimDocument Version), as OpenSim 4.6 reports
 COUNTS = {
@@ -133,11 +133,7 @@ def rich_v4_model() -> str:
     ]
 
     def joint(tag, name, parent, child, coords, extra="", parent_path=None):
-        pp = parent_path or ("/ground" if parent == "ground" else f"/bodyset/{parent}")
-        frames = _pof(f"{name}_p", pp, r(0.2), r()) + _pof(f"{name}_c", f"/bodyset/{child}", r(0.1), r())
-        return (f'<{tag} name="{name}"><socket_parent_frame>{name}_p</socket_parent_frame>'
-                f"<socket_child_frame>{name}_c</socket_child_frame><coordinates>{''.join(coords)}</coordinates>"
-                f"<frames>{frames}</frames>{extra}</{tag}>")
+        return _joint(tag, name, parent, child, coords, r, extra, parent_path)
 
     joints = [
         joint("FreeJoint", "j1", "ground", "b1", [_coord(n, 0.1, (-1, 1)) for n in ("rx", "ry", "rz")]
@@ -591,17 +587,21 @@ def test_unknown_frames_and_bodies(tmp_path):
 # ----------------------------------------------------------------------------------------------------------
 
 
+def _both(key, synthetic):
+    """``(opensim, my reading, OpenSim's model, its initial state)`` of one model."""
+    opensim = _opensim()
+    path = _model_path(key, synthetic)
+    m = opensim.Model(str(path))
+    return opensim, read_osim(path), m, m.initSystem()
+
+
 def _names(s) -> list[str]:
     return [s.get(i).getName() for i in range(s.getSize())]
 
 
 @pytest.mark.parametrize("key", list(MODELS) + ["rich_v4", "legacy_v3"])
 def test_structure_matches_opensim(key, synthetic):
-    opensim = _opensim()
-    path = _model_path(key, synthetic)
-    mine = read_osim(path)
-    m = opensim.Model(str(path))
-    m.initSystem()
+    opensim, mine, m, _ = _both(key, synthetic)
     assert m.getNumBodies() == len(mine.bodies) - 1
     assert m.getNumJoints() == len(mine.joints)
     assert m.getNumCoordinates() == len(mine.coordinates)
@@ -622,11 +622,7 @@ def test_structure_matches_opensim(key, synthetic):
 
 @pytest.mark.parametrize("key", list(MODELS) + ["rich_v4", "legacy_v3"])
 def test_coordinates_match_opensim(key, synthetic):
-    opensim = _opensim()
-    path = _model_path(key, synthetic)
-    mine = read_osim(path)
-    m = opensim.Model(str(path))
-    m.initSystem()
+    opensim, mine, m, _ = _both(key, synthetic)
     types = {1: "rotational", 2: "translational", 3: "coupled"}
     cs = m.getCoordinateSet()
     for i in range(cs.getSize()):
@@ -644,11 +640,7 @@ def test_coordinates_match_opensim(key, synthetic):
 @pytest.mark.parametrize("key", list(MODELS) + ["rich_v4", "legacy_v3"])
 def test_kinematics_match_opensim(key, synthetic):
     """20 random poses within the ranges: markers to 1e-6 m, body origins to 1e-9 m, body rotations to 1e-9."""
-    opensim = _opensim()
-    path = _model_path(key, synthetic)
-    mine = read_osim(path)
-    m = opensim.Model(str(path))
-    state = m.initSystem()
+    opensim, mine, m, state = _both(key, synthetic)
     rng = np.random.default_rng(zlib.crc32(key.encode()))
     dependent = set(mine.dependent_coordinates())
     cs, ms, bs = m.getCoordinateSet(), m.getMarkerSet(), m.getBodySet()
@@ -713,11 +705,7 @@ def _sample_points(f: OsimFunction, n: int = 200) -> np.ndarray:
 def test_functions_match_opensim(key, synthetic):
     """Every CustomJoint transform-axis function and every coupler function, against the function OpenSim read from the
     same file: value, first and second derivative at 200 points (inside, at the knots, outside) to 1e-9."""
-    opensim = _opensim()
-    path = _model_path(key, synthetic)
-    mine = read_osim(path)
-    m = opensim.Model(str(path))
-    m.initSystem()
+    opensim, mine, m, _ = _both(key, synthetic)
     seen: set[tuple] = set()
     for where, f, g in _function_pairs(opensim, m, mine):
         leaf = f.inner if f.kind == "multiplier" else f
@@ -728,7 +716,7 @@ def test_functions_match_opensim(key, synthetic):
         xs = _sample_points(f)
         for order, ours in enumerate((f.value, f.d1, f.d2)):
             np.testing.assert_allclose(ours(xs), _opensim_eval(opensim, g, xs, order), rtol=0, atol=1e-9,
-                                       err_msg=f"{path.name}: {where} ({f.kind}/{leaf.kind}) derivative {order}")
+                                       err_msg=f"{key}: {where} ({f.kind}/{leaf.kind}) derivative {order}")
 
 
 def test_function_kinds_covered_by_the_oracle(synthetic):

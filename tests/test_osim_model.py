@@ -40,7 +40,7 @@ from kinefuse.model.spec import SpecError, load_spec
 from kinefuse.api import load_model
 from osim_xml import DATA
 from osim_xml import MODELS as ALL_MODELS
-from osim_xml import coord as _coord, pof as _pof, vec as _vec, vec3 as _vec3
+from osim_xml import coord as _coord, joint as _joint, vec as _vec, vec3 as _vec3
 
 # Rajagopal's OpenSense model has no markers, so every body is kept and its patella coupler crosses joints
 MODELS = {k: v for k, v in ALL_MODELS.items() if k != "rajagopal_opensense"}
@@ -114,11 +114,7 @@ def synthetic_model(cross_coupler: bool = False) -> str:
     ]
 
     def joint(tag, name, parent, child, coords, extra=""):
-        pp = "/ground" if parent == "ground" else f"/bodyset/{parent}"
-        frames = _pof(f"{name}_p", pp, r(0.2), r()) + _pof(f"{name}_c", f"/bodyset/{child}", r(0.1), r())
-        return (f'<{tag} name="{name}"><socket_parent_frame>{name}_p</socket_parent_frame>'
-                f"<socket_child_frame>{name}_c</socket_child_frame><coordinates>{''.join(coords)}</coordinates>"
-                f"<frames>{frames}</frames>{extra}</{tag}>")
+        return _joint(tag, name, parent, child, coords, r, extra)
 
     joints = [
         joint("FreeJoint", "j1", "ground", "b1", [_coord(n, 0.1, (-1, 1)) for n in ("rx", "ry", "rz")]

@@ -1,12 +1,12 @@
 """OpenSim inverse-kinematics setup files (``--ik-setup FILE``): marker weights as noise, coordinate tasks as
 priors.
 
-OpenSim's InverseKinematicsTool minimises, per frame, ``Σ_i w_i |x_i − x̂_i|² + Σ_c w_c (θ_c − θ̄_c)²``
-over the markers and coordinates of its ``IKTaskSet``. kinefuse's per-frame cost is ``Σ |r|² / σ²`` for every
-reading, so the same weighting is ``σ_i = s / √w_i`` for marker ``i`` and, for a coordinate task, a pseudo-reading of the
+OpenSim's InverseKinematicsTool minimises, per frame, ``Σ_i w_i |x_i − x̂_i|² + Σ_c w_c (θ_c − θ̄_c)²`` over the
+markers and coordinates of its ``IKTaskSet``. kinefuse's per-frame cost is ``Σ |r|² / σ²`` for every reading, so
+the same weighting is ``σ_i = s / √w_i`` for marker ``i`` and, for a coordinate task, a pseudo-reading of the
 coordinate, ``θ̄_c`` at every frame, with noise ``σ_c = s / √w_c`` (a goniometer of gain 1 and no bias named
-``<coord>_task``). ``s`` is the noise of a marker of weight 1 (``scale``, default 1 cm). Markers whose task is
-not applied, has weight 0, or that have no task are not used (as in OpenSim) and are dropped from the model.
+``<coord>_task``). ``s`` is the noise of a marker of weight 1 (``scale``, default 1 cm). Markers whose task is not
+applied, has weight 0, or that have no task are not used (as in OpenSim) and are dropped from the model.
 
 Supported: ``IKMarkerTask`` and ``IKCoordinateTask`` (``value_type`` ``default_value`` or ``manual_value``),
 inline or in a separate file (``<IKTaskSet file="tasks.xml"/>``, relative to the setup file). ``from_file``
