@@ -166,11 +166,8 @@ class Result:
 
         osim = read_osim(self.model.source)
         body = self.model.body
-        q = {}
-        for name in body.coord_names:
-            seg, coord = name.split(".", 1)
-            if coord in {c.name for c in osim.coordinates}:
-                q[coord] = self.value(name)
+        known = {c.name for c in osim.coordinates}
+        q = {name.split(".", 1)[1]: self.value(name) for name in body.coord_names if name.split(".", 1)[1] in known}
         values = coordinate_values(osim, q)
         cols, data = [], []
         for c in osim.coordinates:
