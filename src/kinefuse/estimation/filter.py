@@ -295,6 +295,7 @@ def run_filter(
                 events.append({"frame": k, "time": float(time[k]), "event": "divergence", "reason": why})
                 X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
+                frame = _Frame(layout, present, started)  # every reading: the gate judged them by the lost state
                 res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance)
                 X_lin = res.X
                 bad_run, reinit, recovered, last_reinit, all_rejected = 0, False, False, k, 0
