@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kinefuse.analysis.markers import marker_error_rms
 from kinefuse.api import estimate, load_model
 from kinefuse.io.ik_setup import apply_ik_setup, read_ik_setup
 from kinefuse.io.sto import read_sto
 from kinefuse.io.trc import read_trc
-from kinefuse.model.kinematics import forward
 from kinefuse.model.spec import SpecError
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -64,17 +64,10 @@ def test_weights_become_noise_and_coordinate_tasks_pseudo_readings():
 
 def _marker_rms_per_frame(res, trc_path, frames):
     """OpenSim's marker_error_RMS: per frame, sqrt(mean over the used markers of |model - measured|²)."""
-    model = res.model
-    rec, _ = read_trc(trc_path)
-    body = model.body
-    q = np.stack([res.value(c) for c in body.coord_names], 1)[frames]
-    kin = forward(body, q)
-    out = []
-    for s in [s for s in model.sensors if s.kind == "marker"]:
-        pred = s.predict(body, kin, np.broadcast_to(s.mean, (len(frames), len(s.mean))))
-        meas = rec.select(s.name, ("x", "y", "z"))[frames]
-        out.append(np.sum((pred - meas) ** 2, 1))
-    return np.sqrt(np.mean(np.stack(out, 1), 1))
+    used = [s.name for s in res.model.sensors if s.kind == "marker"]  # (the IK setup's, with a task)
+    names, errors = res.marker_errors(trc_path, used)
+    assert len(names) == len(used)
+    return marker_error_rms(errors[frames])
 
 
 @pytest.fixture(scope="module")
@@ -155,3 +148,59 @@ def test_cli_ik_setup_and_its_errors(tmp_path):
                            "--ik-setup", str(bad), "--out", str(tmp_path / "est")], capture_output=True, text=True,
                           env=env, timeout=300)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "from_file" in proc.stderr
+
+
+def _trc_subset(src: Path, dst: Path, frames: int) -> Path:
+    """The first ``frames`` frames of a TRC file (header updated), for short runs."""
+    lines = src.read_text().splitlines()
+    head, rows = lines[:5], [r for r in lines[5:] if r.strip()][:frames]
+    cells = head[2].split("\t")
+    cells[2] = cells[7] = str(frames)  # NumFrames, OrigNumFrames
+    head[2] = "\t".join(cells)
+    dst.write_text("\n".join(head + rows) + "\n")
+    return dst
+
+
+def test_with_an_ik_setup_there_is_no_outlier_gate_unless_the_config_sets_one(tmp_path):
+    """OpenSim's problem has no outlier gate; with 1 cm/sqrt(w) noise, misplaced markers would look like
+    outliers (rajagopal_walk loses whole legs that way). An explicit outlier_probability still applies."""
+    trc = _trc_subset(shared(G, "subject01_walk1.trc"), tmp_path / "walk40.trc", 40)
+    model, setup = shared(G, "subject01_simbody.osim"), shared(G, "subject01_Setup_IK.xml")
+    plain = estimate(model, trc, calibration="off", ik_setup=setup)
+    assert plain.summary["rejected"] == {}
+    cfg = tmp_path / "gate.toml"
+    cfg.write_text("[estimation]\noutlier_probability = 0.3\n")  # a gate that must reject something
+    gated = estimate(model, trc, calibration="off", ik_setup=setup, config=cfg)
+    assert sum(gated.summary["rejected"].values()) > 0
+
+
+def test_the_static_trial_uses_the_markers_the_ik_setup_leaves_out(tmp_path):
+    """A marker without an IK task is not used in the movement trial, as in OpenSim, but the static trial (the
+    calibration) uses it; without a static trial it is not in the model at all."""
+    walk = _trc_subset(shared(G, "subject01_walk1.trc"), tmp_path / "walk30.trc", 30)
+    static = _trc_subset(shared(G, "subject01_static.trc"), tmp_path / "static30.trc", 30)
+    text = shared(G, "subject01_Setup_IK.xml").read_text()
+    start = text.index('<IKMarkerTask name="R.ASIS">')
+    end = text.index("</IKMarkerTask>", start)
+    task = text[start:end]
+    setup = tmp_path / "setup.xml"
+    setup.write_text(text[:start] + task.replace("<apply>true</apply>", "<apply>false</apply>") + text[end:])
+    assert read_ik_setup(setup).marker_weights.get("R_ASIS", 0.0) == 0.0
+    model = shared(G, "subject01_simbody.osim")
+    alone = estimate(model, walk, ik_setup=setup)
+    assert "R_ASIS" not in [s.name for s in alone.model.sensors]
+    res = estimate(model, walk, ik_setup=setup, static=static)
+    assert "R_ASIS" in [s.name for s in res.model.sensors]
+    assert any("(but in the static trial)" in n and "R_ASIS" in n for n in res.notes)
+    assert res.output.residual_count["R_ASIS"] == 0  # no reading of it entered the movement trial
+    # the walk has R_ASIS readings, and the fit did not use them: moving them by a metre changes nothing
+    assert "R_ASIS.x" in read_trc(walk)[0].columns
+    lines = walk.read_text().splitlines()
+    col = 2 + 3 * lines[3].split("\t")[2:].index("R.ASIS")  # x column of R.ASIS in the data rows
+    rows = [r.split("\t") for r in lines[5:]]
+    for r in rows:
+        r[col] = repr(float(r[col]) + 1000.0)  # mm
+    moved = tmp_path / "walk30_moved.trc"
+    moved.write_text("\n".join(lines[:5] + ["\t".join(r) for r in rows]) + "\n")
+    again = estimate(model, moved, ik_setup=setup, static=static)
+    np.testing.assert_array_equal(again.output.mean, res.output.mean)

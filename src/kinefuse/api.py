@@ -22,6 +22,7 @@ from .io.results import write_netcdf, write_states_csv, write_summary
 from .model.spec import SpecError, read_toml
 from .sensors.registry import Model
 from .sensors.registry import load_model as _load_model
+from .sensors.registry import with_prior_stds
 
 Method = Literal["filter", "smoother"]
 
@@ -157,6 +158,46 @@ class Result:
                 written.append(write_estimated_osim(self, out / f"{Path(self.model.source).stem}_kinefuse.osim"))
         return written
 
+    def offsets(self) -> np.ndarray:
+        """The joint offsets per frame ``(T, S, 3)``: estimated where the run estimated them, else the prior."""
+        body = self.model.body
+        off = np.broadcast_to(body.offsets, (len(self.time),) + body.offsets.shape).copy()
+        for i, seg in enumerate(body.segment_names):
+            for k, ax in enumerate("xyz"):
+                if f"{seg}.offset.{ax}" in self.names:
+                    off[:, i, k] = self.value(f"{seg}.offset.{ax}")
+        return off
+
+    def marker_errors(self, recording: Recording | str | Path, markers: Sequence[str] | None = None,
+                      lab_axes: Sequence[str] | None = None) -> tuple[tuple[str, ...], np.ndarray]:
+        """The distance (m) between each marker of ``recording`` and the model's marker, with this result's
+        coordinates, offsets and placements, per frame: ``(names, (T, M))``, NaN where the file has no reading.
+        ``markers``: those to compare (default: every marker sensor the recording has); the recording must
+        have this result's times. OpenSim's ``marker_error_RMS`` is
+        :func:`kinefuse.analysis.markers.marker_error_rms` of it over the markers OpenSim's IK used."""
+        from .analysis.markers import model_marker_positions
+
+        rec = recording if isinstance(recording, Recording) else read_recordings([recording], lab_axes)
+        if len(rec.time) != len(self.time) or not np.allclose(rec.time, self.time, atol=1e-9):
+            raise SpecError(f"{rec.source}: its times are not this result's ({len(rec.time)} frames against "
+                            f"{len(self.time)})")
+        have = set(rec.columns)
+        sensors = [s for s in self.model.sensors if s.kind == "marker" and f"{s.name}.x" in have
+                   and (markers is None or s.name in markers)]
+        positions = {}
+        for s in sensors:
+            x = np.broadcast_to(s.mean[:3], (len(self.time), 3)).copy()
+            for k, ax in enumerate("xyz"):
+                if f"{s.name}.position.{ax}" in self.names:
+                    x[:, k] = self.value(f"{s.name}.position.{ax}")
+            positions[s.name] = x
+        q = np.stack([self.value(c) for c in self.model.body.coord_names], 1)
+        pred = model_marker_positions(self.model, q, self.offsets(), positions)
+        names = tuple(positions)
+        err = np.stack([np.linalg.norm(pred[n] - rec.select(n, ("x", "y", "z")), axis=1) for n in names], 1) \
+            if names else np.zeros((len(self.time), 0))
+        return names, err
+
     def write_mot(self, path: str | Path) -> Path:
         """The coordinates as OpenSim writes IK results: every coordinate of the ``.osim`` model, under its
         OpenSim name, rotations in degrees, translations in metres; locked coordinates at their default,
@@ -179,15 +220,27 @@ class Result:
         return path
 
 
-def load_model(source: str | Path | dict) -> Model:
+def load_model(source: str | Path | dict, marker_set: str | Path | None = None) -> Model:
     """A model from a TOML file, a built-in name (``arm7``, ``fullbody``), a dict shaped like the TOML, or an
     OpenSim ``.osim`` file (read without OpenSim and converted with default priors: marker placements and
-    segment sizes 2 cm, :func:`kinefuse.io.osim_model.model_from_osim`)."""
+    segment sizes 2 cm, :func:`kinefuse.io.osim_model.model_from_osim`).
+
+    ``marker_set``: an OpenSim marker set file whose markers are added to an ``.osim`` model first (a generic
+    model such as ``gait2354_simbody.osim`` has none; its scale setup's ``gait2354_Scale_MarkerSet.xml`` has
+    them), replacing markers of the same name (:func:`kinefuse.io.osim.read_marker_set`)."""
     if isinstance(source, (str, Path)) and str(source).lower().endswith(".osim"):
-        from .io.osim import read_osim
+        from .io.osim import read_marker_set, read_osim
         from .io.osim_model import model_from_osim
 
-        return model_from_osim(read_osim(source))
+        osim = read_osim(source)
+        if marker_set is None:
+            return model_from_osim(osim)
+        model = model_from_osim(read_marker_set(marker_set, osim))
+        return replace(model, marker_set=str(marker_set))  # the .osim writer adds its markers
+    if marker_set is not None:
+        raise SpecError(f"--marker-set: {marker_set} adds OpenSim markers to an OpenSim .osim model; "
+                        f"the model {source if isinstance(source, (str, Path)) else '<dict>'} is not one "
+                        "(give its markers as sensors in the spec)")
     return _load_model(source)
 
 
@@ -196,11 +249,7 @@ def load_options(model: Model, config: str | Path | None = None, calibration: st
     """The model's ``[estimation]`` table, then a ``--config`` file's, then explicit overrides."""
     opts = parse_options(model.estimation, model.source)
     if config is not None:
-        data = read_toml(config, "config file")
-        table = data.get("estimation", {k: v for k, v in data.items() if k != "recording"})
-        if not isinstance(table, dict):
-            raise SpecError(f"{config}: estimation: must be a table")
-        opts = parse_options(table, str(config), opts)
+        opts = parse_options(_estimation_table(config), str(config), opts)
     if calibration is not None:
         if calibration not in ("all", "sensors", "off"):
             raise SpecError(f"--calibration: must be all, sensors or off, got {calibration!r}")
@@ -212,7 +261,7 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
              options: EstimationOptions | None = None, config: str | Path | None = None,
              calibration: str | None = None, progress: Callable[[int, int], None] | None = None,
              lab_axes: Sequence[str] | None = None, ik_setup: str | Path | None = None,
-             static: str | Path | Recording | None = None) -> Result:
+             static: str | Path | Recording | None = None, marker_set: str | Path | None = None) -> Result:
     """Estimate the movement (and calibration) in ``recordings`` with ``model``.
 
     ``model``: a :class:`Model`, a TOML path, a built-in name or an OpenSim ``.osim`` file; ``recordings``:
@@ -221,15 +270,29 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     ``config`` file, else the file's axes as they are). ``ik_setup``: an OpenSim IK setup XML whose marker
     weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`).
     ``static``: a static trial (the subject standing still) estimated first, by the smoother; the movement
-    trial starts from its posterior calibration (means and their full covariance).
+    trial starts from its posterior calibration (means and their full covariance). ``marker_set``: an OpenSim
+    marker set file added to an ``.osim`` model (see :func:`load_model`).
     Raises :class:`SpecError` for bad input.
     """
     if not isinstance(model, Model):
-        model = load_model(model)
+        model = load_model(model, marker_set)
+    elif marker_set is not None:
+        raise SpecError("marker_set: give the .osim path with it, not a loaded Model "
+                        "(kinefuse.load_model(path, marker_set) does both)")
+    if config is not None:
+        priors = _priors_table(config)
+        if priors:
+            model = with_prior_stds(model, priors.get("position_std"), priors.get("offset_std"),
+                                    f"{config}: priors")
     if method not in ("filter", "smoother"):
         raise SpecError(f"--method: must be filter or smoother, got {method!r}")
     if options is None:
         options = load_options(model, config, calibration)
+        if ik_setup is not None and "outlier_probability" not in _option_keys(model, config):
+            # OpenSim's problem has no outlier gate, and its weights say how much each marker counts, not how
+            # well it fits: with 1 cm/√w noise a misplaced marker looks like an outlier, and gating such readings
+            # loses whole limbs (rajagopal_walk). An explicit outlier_probability still applies.
+            options = replace(options, outlier_probability=0.0)
     elif calibration is not None:
         options = replace(options, calibration=calibration)
     recs = [r for r in recordings if isinstance(r, Recording)]
@@ -242,14 +305,18 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         raise SpecError("no recording given")
     rec = recs[0] if len(recs) == 1 else merge(recs)
     notes: list[str] = []
+    unused: set[str] = set()  # markers the IK setup does not use in the movement trial (a static trial may)
     if ik_setup is not None:
-        from .io.ik_setup import apply_ik_setup, read_ik_setup, task_readings
+        from .io.ik_setup import apply_ik_setup, read_ik_setup, task_readings, unused_markers
 
-        model, tasks, ik_notes = apply_ik_setup(model, read_ik_setup(ik_setup))
+        setup = read_ik_setup(ik_setup)
+        model, tasks, ik_notes = apply_ik_setup(model, setup, keep_unused=static is not None)
+        unused = unused_markers(model, setup)
         notes += ik_notes
         if tasks:
             rec = merge([rec, task_readings(rec.time, tasks)])
     readings = bind(model, rec, notes)
+    readings = [np.full_like(z, np.nan) if s.name in unused else z for s, z in zip(model.sensors, readings)]
     run = run_smoother if method == "smoother" else run_filter
     params_prior = None
     if static is not None:
@@ -273,10 +340,39 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     return Result(model, out, method, tuple(notes), trial)
 
 
+def _estimation_table(config: str | Path) -> dict:
+    """The ``[estimation]`` table of a config file (or its top-level keys, less ``[recording]``), checked."""
+    data = read_toml(config, "config file")
+    table = data.get("estimation", {k: v for k, v in data.items() if k not in ("recording", "priors")})
+    if not isinstance(table, dict):
+        raise SpecError(f"{config}: estimation: must be a table")
+    return table
+
+
+def _option_keys(model: Model, config: str | Path | None) -> set[str]:
+    """The [estimation] options the model spec and the config file set explicitly."""
+    return set(model.estimation) | (set(_estimation_table(config)) if config is not None else set())
+
+
 def _marker_rms(out: FilterOutput, model: Model) -> float | None:
     markers = [s.name for s in model.sensors if s.kind == "marker"]
     n = sum(out.residual_count[m] for m in markers)
     return float(np.sqrt(sum(out.residual_sq[m] for m in markers) / n)) if n else None
+
+
+def _priors_table(config: str | Path) -> dict:
+    """The ``[priors]`` table of a config file (``position_std``, ``offset_std``: name pattern -> std), checked."""
+    data = read_toml(config, "config file")
+    table = data.get("priors", {})
+    if not isinstance(table, dict):
+        raise SpecError(f"{config}: priors: must be a table")
+    unknown = sorted(set(table) - {"position_std", "offset_std"})
+    if unknown:
+        raise SpecError(f"{config}: priors: unknown key(s) {', '.join(unknown)} (known: position_std, offset_std)")
+    for key, sub in table.items():
+        if not isinstance(sub, dict):
+            raise SpecError(f"{config}: priors.{key}: must be a table of name pattern = std (m)")
+    return table
 
 
 def _recording_table(config: str | Path) -> dict:

@@ -150,6 +150,9 @@ def estimate(
                                                        "coordinate tasks priors"),
     static: Optional[Path] = typer.Option(None, help="a static trial: its calibration is estimated first and the "
                                                      "movement trial starts from it"),
+    marker_set: Optional[Path] = typer.Option(None, help="an OpenSim marker set XML (a scale setup's "
+                                                         "marker_set_file) whose markers are added to the .osim "
+                                                         "model, replacing those of the same name"),
 ) -> None:
     """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""
     from .api import estimate as run
@@ -160,7 +163,7 @@ def estimate(
             raise SpecError(f"--method: must be filter or smoother, got {method!r}")
         with _progress() as bar:
             res = run(model, *recordings, method=method, config=config, calibration=calibration, progress=bar,
-                      ik_setup=ik_setup, static=static)
+                      ik_setup=ik_setup, static=static, marker_set=marker_set)
         written = res.write(out)
     except SpecError as e:
         _fail(str(e))

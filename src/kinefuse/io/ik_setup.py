@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import copy
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -122,9 +122,14 @@ def read_ik_setup(path: str | Path) -> IKSetup:
     return IKSetup(str(path), markers, coords, get("model_file"), get("marker_file"), time_range)
 
 
-def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01) -> tuple[Model, dict[str, float], list[str]]:
+def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01, keep_unused: bool = False
+                   ) -> tuple[Model, dict[str, float], list[str]]:
     """The model with marker noise ``scale / √w`` (unused markers dropped) and a ``<coord>_task`` goniometer per
-    coordinate task; returns it, the task readings (column -> constant value) and notes for the summary."""
+    coordinate task; returns it, the task readings (column -> constant value) and notes for the summary.
+
+    ``keep_unused``: keep the markers without a task in the model (with their own noise), for a static trial
+    that uses them; the caller then ignores their readings in the trial the setup is for
+    (:func:`unused_markers` names them)."""
     raw = copy.deepcopy(model.raw)
     if not raw.get("segments"):
         raise SpecError(f"{setup.source}: --ik-setup needs a model built from a spec (TOML or .osim)")
@@ -140,9 +145,11 @@ def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01) -> tuple[M
             kept.append(s)
         else:
             dropped.append(s["name"])
+            if keep_unused:
+                kept.append(s)
     if dropped:
-        notes.append(f"{setup.source}: {len(dropped)} marker(s) without an applied task of weight > 0 are not used: "
-                     + ", ".join(dropped))
+        notes.append(f"{setup.source}: {len(dropped)} marker(s) without an applied task of weight > 0 are not used"
+                     + (" (but in the static trial)" if keep_unused else "") + ": " + ", ".join(dropped))
     unknown = sorted(set(setup.marker_weights) - {s["name"] for s in raw.get("sensors", [])})
     if unknown:
         notes.append(f"{setup.source}: marker task(s) for markers the model does not have: {', '.join(unknown)}")
@@ -166,7 +173,13 @@ def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01) -> tuple[M
         notes.append(f"{setup.source}: coordinate task(s) for coordinates the model does not estimate (locked or "
                      f"absent): {', '.join(skipped)}")
     raw["sensors"] = kept
-    return build_model(parse_spec(raw, source=model.source)), readings, notes
+    new = replace(build_model(parse_spec(raw, source=model.source)), marker_set=model.marker_set)
+    return new, readings, notes
+
+
+def unused_markers(model: Model, setup: IKSetup) -> set[str]:
+    """The model's marker sensors that the setup gives no applied task of weight > 0."""
+    return {s.name for s in model.sensors if s.kind == "marker" and setup.marker_weights.get(s.name, 0.0) <= 0}
 
 
 def task_readings(time: np.ndarray, readings: dict[str, float]) -> Recording:

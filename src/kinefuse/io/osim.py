@@ -36,7 +36,7 @@ import math
 import posixpath
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -838,6 +838,21 @@ def _set_name(el: ET.Element | None, default: str) -> str:
     return default if el is None else (el.get("name") or default)
 
 
+def _parse(r: _Reader) -> ET.Element:
+    """The root element of ``r.path``; a one-line SpecError for a missing, unreadable or malformed file."""
+    try:
+        tree = ET.parse(r.path)
+    except FileNotFoundError:
+        raise r.fail("", "no such file") from None
+    except ET.ParseError as e:
+        line, col = getattr(e, "position", (0, 0))
+        msg = str(e).split(":")[0]
+        raise r.fail("", f"not valid XML (line {line}, column {col}): {msg}") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError, OSError) as e:
+        raise r.fail("", f"cannot read: {e}") from None
+    return tree.getroot()
+
+
 def read_osim(path: str | Path) -> OsimModel:
     """Read an OpenSim model file (OpenSim 3.x or 4.x layout) into an :class:`OsimModel`.
 
@@ -847,17 +862,7 @@ def read_osim(path: str | Path) -> OsimModel:
     """
     path = Path(path)
     r = _Reader(path)
-    try:
-        tree = ET.parse(path)
-    except FileNotFoundError:
-        raise r.fail("", "no such file") from None
-    except ET.ParseError as e:
-        line, col = getattr(e, "position", (0, 0))
-        msg = str(e).split(":")[0]
-        raise r.fail("", f"not valid XML (line {line}, column {col}): {msg}") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError, OSError) as e:
-        raise r.fail("", f"cannot read: {e}") from None
-    root = tree.getroot()
+    root = _parse(r)
     if root.tag != "OpenSimDocument":
         raise r.fail("", f"not an OpenSim model file (root element <{root.tag}>, expected <OpenSimDocument>)")
     try:
@@ -1109,3 +1114,48 @@ def _read_couplers(r: _Reader, mel: ET.Element, coord_names: set[str]) -> list[O
     except ValueError as e:
         raise r.fail("", str(e)) from None
     return out
+
+
+def read_marker_set(path: str | Path, osim: OsimModel) -> OsimModel:
+    """``osim`` with the markers of an OpenSim marker set file (``<OpenSimDocument><MarkerSet>``, the
+    ``marker_set_file`` of a scale setup such as ``gait2354_Scale_MarkerSet.xml``) added, as OpenSim's
+    ``Model.updateMarkerSet`` does: a marker of the same name as one of the model's replaces it, the others
+    are appended in file order.
+
+    A marker names its body by ``<body>`` (OpenSim 3.x) or ``<socket_parent_frame>`` (4.x: ``/bodyset/NAME``,
+    ``NAME`` or ``/ground``). Raises :class:`~kinefuse.model.spec.SpecError` (one line, naming the file and
+    the marker) for a file that is not a marker set, a body the model does not have, a marker on an offset
+    frame, or a bad ``<location>``.
+    """
+    path = Path(path)
+    r = _Reader(path)
+    root = _parse(r)
+    mset = root if root.tag == "MarkerSet" else root.find("MarkerSet")
+    if mset is None:
+        raise r.fail("", f"not an OpenSim marker set file (no <MarkerSet> under <{root.tag}>)")
+    bodies = set(osim.bodies)
+    added: dict[str, OsimMarker] = {}
+    for mk in _set_objects(mset):
+        if mk.tag != "Marker":
+            continue
+        mname = mk.get("name", "")
+        where = f"marker {mname!r}"
+        if not mname:
+            raise r.fail("marker", "a <Marker> without a name")
+        ref = (mk.findtext("body") or mk.findtext("socket_parent_frame")
+               or mk.findtext("socket_parent_frame_connectee_name") or "").strip()
+        if not ref:
+            raise r.fail(where, "no <body> or <socket_parent_frame>")
+        parts = [p for p in ref.split("/") if p not in ("", "..")]
+        body = parts[-1] if parts else ""
+        if len(parts) > 2 or (len(parts) == 2 and parts[0] != "bodyset") or body not in bodies:
+            raise r.fail(where, f"{ref!r} is not a body of {osim.source} (bodies: "
+                                f"{', '.join(b for b in osim.bodies)})")
+        if mname in added:
+            raise r.fail(where, "listed twice")
+        added[mname] = OsimMarker(mname, body, r.floats(mk, "location", where, 3, [0, 0, 0]),
+                                  r.flag(mk, "fixed", where, False))
+    if not added:
+        raise r.fail("", "the marker set holds no <Marker>")
+    markers = [added.pop(m.name, m) for m in osim.markers] + list(added.values())
+    return replace(osim, markers=tuple(markers))

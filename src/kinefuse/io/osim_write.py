@@ -48,6 +48,7 @@ original file is never overwritten.
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from xml.parsers import expat
@@ -67,6 +68,7 @@ from .osim import (
     _Reader,
     _set_name,
     _set_objects,
+    read_marker_set,
     read_osim,
 )
 from .osim_model import osim_spec
@@ -180,15 +182,16 @@ class _Doc:
             i -= 1
         return self.data[i:pos] if i == 0 or self.data[i - 1] in b"\r\n" else b""
 
-    def add_child(self, el: ET.Element, xml: str) -> None:
-        """Insert the element ``xml`` as ``el``'s last child, indented as its siblings."""
+    def add_child(self, el: ET.Element, xml: str | list[str]) -> None:
+        """Insert the element ``xml`` (or the elements of a list, each on its own line) as ``el``'s last
+        child(ren), indented as its siblings. Call it once per element ``el``."""
         s, ste, ets, e = self.spans[id(el)]
-        body = self._enc(xml)
         own = self._indent(s)
         kids = _children(el)
         step = (self._indent(self.spans[id(kids[0])][0]) if kids else b"") or own + (b"\t" if b"\t" in own or
                                                                                        not own else b"  ")
         newline = b"\r\n" if b"\r\n" in self.data[:4096] else b"\n"
+        body = (newline + step if own else b"").join(self._enc(x) for x in ([xml] if isinstance(xml, str) else xml))
         if ets < 0:  # <el ... />
             if own:
                 self._edit(s, e, self.data[s:ste - 2].rstrip() + b">" + newline + step + body + newline + own
@@ -366,6 +369,12 @@ def write_estimated_osim(result, path: str | Path, frame: int = -1) -> Path:
         raise SpecError(f"{path}: is the model's source file; write the estimated model elsewhere")
     k, est = _estimates(result, frame)
     osim = read_osim(source)  # validates the file (one-line SpecError)
+    in_file = {m.name: m.body for m in osim.markers}
+    marker_set = getattr(result.model, "marker_set", None)
+    from_set: set[str] = set()  # OpenSim markers the model took from a marker set file: always written
+    if marker_set:
+        osim = read_marker_set(marker_set, osim)
+        from_set = {m.name for m in read_marker_set(marker_set, replace(osim, markers=())).markers}
     spec = osim_spec(osim)
     seg_offset = {s["name"]: np.array(s["offset"], dtype=float) for s in spec["segments"]}
     marker_pos = {s["name"]: np.array(s["position"], dtype=float) for s in spec["sensors"]}
@@ -400,27 +409,38 @@ def write_estimated_osim(result, path: str | Path, frame: int = -1) -> Path:
         R_pm = np.eye(3) if j.parent == "ground" else joint_of[j.parent].child_offset.rotation
         joint_targets[j.name] = j.parent_offset.position + R_pm @ delta
     marker_targets: dict[str, np.ndarray] = {}  # OpenSim marker name -> x_B in its body
+    for m in osim.markers:
+        if m.name in from_set:
+            marker_targets[m.name] = m.location
     for sensor, x in new_markers.items():
         m = marker_of[sensor]
         delta = x - marker_pos[sensor]
         if not np.any(delta):
             continue
         marker_targets[m.name] = m.location + joint_of[m.body].child_offset.rotation @ delta
+    # markers of the marker set the file lacks (added) or puts on another body (moved): body and location
+    # and, as OpenSim's updateMarkerSet, the marker set's <fixed> flags
+    merged = {m.name: m for m in osim.markers}
+    placed = {name: (merged[name].body, x, merged[name].fixed) for name, x in marker_targets.items()
+              if in_file.get(name) != merged[name].body or name in from_set}
+    for name in placed:
+        del marker_targets[name]
 
     doc = _Doc(source.read_bytes())
     mel = doc.root.find("Model")
     assert mel is not None  # (read_osim checked)
     r = _Reader(source)
     if _set_objects(mel.find("JointSet")) or mel.find("Ground") is not None:  # the reader's test
-        _write_v4(doc, r, mel, osim, joint_targets, marker_targets)
+        _write_v4(doc, r, mel, osim, joint_targets, marker_targets, placed)
     else:
-        _write_v3(doc, mel, osim, joint_targets, marker_targets)
+        _write_v3(doc, mel, osim, joint_targets, marker_targets, placed)
     doc.set_attribute(mel, "name", osim.name + NAME_SUFFIX)
     t = float(result.time[k])
     doc.insert_comment(f"Written by kinefuse from {source} with the segment offsets and marker placements "
                        f"estimated at frame {k} of {len(result.time)} (time {t!r} s): "
                        f"{len(joint_targets)} joint offset(s) and {len(marker_targets)} marker location(s) "
-                       "changed; everything else as in that file.")
+                       "changed" + (f", {len(placed)} marker(s) of the marker set {marker_set} added or moved"
+                                    if placed else "") + "; everything else as in that file.")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(doc.result())
     return path
@@ -434,8 +454,52 @@ def _set_vector(doc: _Doc, el: ET.Element, tag: str, value: np.ndarray) -> None:
         doc.set_text(sub, _num(value))
 
 
+def _place_markers(doc: _Doc, mel: ET.Element, placed: dict[str, tuple[str, np.ndarray, bool]], body_ref) -> None:
+    """Write each marker of ``placed`` (name -> (body, location in it, fixed), the markers of a marker set):
+    a marker the file has gets that body (its frame reference replaced where it differs), location and
+    ``<fixed>``; the others are appended to the MarkerSet (made when the model has none).
+    ``body_ref(marker element or None, body)`` gives the (tag, text) naming the body."""
+    if not placed:
+        return
+    mset = mel.find("MarkerSet")
+    existing = {mk.get("name", ""): mk for mk in _set_objects(mset) if mk.tag == "Marker"}
+    new = []
+    for name, (body, x, fixed) in placed.items():
+        mk = existing.get(name)
+        tag, text = body_ref(mk, body)
+        flag = "true" if fixed else "false"
+        if mk is None:
+            new.append(f"<Marker name={quoteattr(name)}><{tag}>{escape(text)}</{tag}><location>{_num(x)}"
+                       f"</location><fixed>{flag}</fixed></Marker>")
+            continue
+        adds = []  # (one add_child per element)
+        sock, loc, el = mk.find(tag), mk.find("location"), mk.find("fixed")
+        if sock is None:
+            adds.append(f"<{tag}>{escape(text)}</{tag}>")
+        elif (sock.text or "").strip() != text:
+            doc.set_text(sock, text)
+        if loc is None:
+            adds.append(f"<location>{_num(x)}</location>")
+        else:
+            doc.set_text(loc, _num(x))
+        if el is None:
+            adds.append(f"<fixed>{flag}</fixed>")
+        elif (el.text or "").strip().lower() not in ((flag, "1") if fixed else (flag, "0")):
+            doc.set_text(el, flag)
+        if adds:
+            doc.add_child(mk, adds)
+    if not new:
+        return
+    if mset is None:
+        doc.add_child(mel, f"<MarkerSet name=\"markerset\"><objects>{''.join(new)}</objects><groups /></MarkerSet>")
+    elif mset.find("objects") is None:
+        doc.add_child(mset, f"<objects>{''.join(new)}</objects>")
+    else:
+        doc.add_child(mset.find("objects"), new)
+
+
 def _write_v3(doc: _Doc, mel: ET.Element, osim: OsimModel, joint_targets: dict[str, np.ndarray],
-              marker_targets: dict[str, np.ndarray]) -> None:
+              marker_targets: dict[str, np.ndarray], placed: dict[str, tuple[str, np.ndarray, bool]]) -> None:
     for b in _set_objects(mel.find("BodySet")):
         holder = b.find("Joint")
         for jel in _children(holder if holder is not None else b.find("joint")):
@@ -446,10 +510,11 @@ def _write_v3(doc: _Doc, mel: ET.Element, osim: OsimModel, joint_targets: dict[s
         x = marker_targets.get(mk.get("name", "")) if mk.tag == "Marker" else None
         if x is not None:
             _set_vector(doc, mk, "location", x)
+    _place_markers(doc, mel, placed, lambda mk, body: ("body", body))
 
 
 def _write_v4(doc: _Doc, r: _Reader, mel: ET.Element, osim: OsimModel, joint_targets: dict[str, np.ndarray],
-              marker_targets: dict[str, np.ndarray]) -> None:
+              marker_targets: dict[str, np.ndarray], placed: dict[str, tuple[str, np.ndarray, bool]]) -> None:
     m = _V4(r, mel)
     for jname, p_pf in joint_targets.items():
         jel, jpath = m.joints[jname]
@@ -488,3 +553,5 @@ def _write_v4(doc: _Doc, r: _Reader, mel: ET.Element, osim: OsimModel, joint_tar
         _, X_bq = m.frames.resolve(frame)
         loc = x_b if X_bq.is_identity else X_bq.rotation.T @ (x_b - X_bq.position)
         _set_vector(doc, mk, "location", loc)
+    _place_markers(doc, mel, placed, lambda mk, body: (
+        getattr(_socket(mk, "marker") if mk is not None else None, "tag", "socket_parent_frame"), m.body_path[body]))

@@ -39,6 +39,7 @@ class Model:
     estimation: dict[str, Any] = field(default_factory=dict)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
     source: str = "<spec>"
+    marker_set: str | None = None  # an OpenSim marker set file whose markers an .osim model took (api.load_model)
 
     def sensor(self, name: str) -> Sensor:
         for s in self.sensors:
@@ -86,3 +87,35 @@ def load_model(source: str | Path | dict) -> Model:
 
 
 __all__ = ["Model", "SENSOR_TYPES", "SpecError", "build_model", "load_model", "register_sensor_type"]
+
+
+def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
+                    offset_std: dict[str, float] | None = None, where: str = "priors") -> Model:
+    """``model`` rebuilt with new prior stds: ``position_std`` maps sensor-name patterns (``fnmatch``, e.g.
+    ``"*ASIS"``, ``"*"``) to the placement std (m) of the sensors they match, ``offset_std`` segment-name
+    patterns to the offset std (m). Later patterns win over earlier ones. A pattern that matches nothing, or
+    a sensor without a placement, is a one-line :class:`SpecError` (``where`` names the table)."""
+    import copy
+    import fnmatch
+    import math
+    from dataclasses import replace
+
+    raw = copy.deepcopy(model.raw)
+    if not raw.get("segments"):
+        raise SpecError(f"{where}: needs a model built from a spec (TOML or .osim)")
+    for key, patterns, items in (("position_std", position_std, raw.get("sensors", [])),
+                                 ("offset_std", offset_std, raw["segments"])):
+        for pattern, std in (patterns or {}).items():
+            hits = [t for t in items if fnmatch.fnmatchcase(str(t.get("name", "")), pattern)]
+            if not hits:
+                what = "sensor" if key == "position_std" else "segment"
+                raise SpecError(f"{where}.{key}: {pattern!r} matches no {what} of {model.source}")
+            if isinstance(std, bool) or not isinstance(std, (int, float)) or not math.isfinite(std) or std < 0:
+                raise SpecError(f"{where}.{key}: {pattern!r}: the std must be a number >= 0 (m), got {std!r}")
+            for t in hits:
+                if key == "position_std" and "position.x" not in SENSOR_TYPES[t["type"]].param_names:
+                    raise SpecError(f"{where}.{key}: {pattern!r} matches sensor {t['name']!r}, which has no "
+                                    "placement (position) to estimate")
+                t[key] = float(std)
+    new = build_model(parse_spec(raw, source=model.source))
+    return replace(new, marker_set=model.marker_set)

@@ -1,0 +1,164 @@
+"""kinefuse against OpenSim 4.6's inverse kinematics on the shared walking trials (issue 4, item 5).
+
+    python bench/accuracy_opensim.py CASE [--method filter|smoother] [--calibration all|sensors|off]
+                                          [--no-ik-setup] [--no-static] [--out DIR] [option=value ...]
+
+CASE is one of:
+
+* ``gait2354-scaled``: ``gait2354_walk/subject01_simbody.osim`` (scaled by OpenSim) on ``subject01_walk1.trc``;
+* ``gait2354-generic``: the unscaled ``gait2354_simbody.osim`` with the markers of
+  ``gait2354_Scale_MarkerSet.xml`` (``--marker-set``), calibrated from ``subject01_static.trc`` (``--static``)
+  and the walk itself: no separate scaling step;
+* ``rajagopal``: ``rajagopal_walk/subject_walk_scaled.osim`` on ``markers_walk.trc`` (static ``static_walk_1.trc``).
+
+The IK setup of the trial is passed (``--ik-setup``) unless ``--no-ik-setup``; the static trial is passed for the
+generic model unless ``--no-static``. ``option=value`` pairs set ``[estimation]`` options (numbers or strings).
+
+Prints, per OpenSim coordinate, the RMS difference from OpenSim's IK over the frames OpenSim solved (deg, or
+mm for translations) and kinefuse's mean std there; the per-frame 3D marker RMS as OpenSim computes it
+(``marker_error_RMS``: over the markers the IK setup uses, with kinefuse's estimated placements and segment
+offsets), averaged over frames, beside OpenSim's; and for a calibrated run the estimated segment lengths beside
+the model's and OpenSim's scaled model's. The numbers in the issue notes and ``docs/real_data.md`` come from
+this script (not a speed benchmark).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from kinefuse.analysis.markers import marker_error_rms
+from kinefuse.api import estimate, load_model, load_options
+from kinefuse.io.ik_setup import read_ik_setup
+from kinefuse.io.osim import read_marker_set, read_osim
+from kinefuse.io.osim_model import model_from_osim
+from kinefuse.io.markers import label_to_name
+from kinefuse.io.sto import read_sto
+from kinefuse.model.kinematics import forward
+from kinefuse.model.spec import read_toml
+
+DATA = Path(os.environ.get("KINEFUSE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+CASES = {
+    "gait2354-scaled": dict(model="gait2354_walk/subject01_simbody.osim", trial="gait2354_walk/subject01_walk1.trc",
+                            setup="gait2354_walk/subject01_Setup_IK.xml", static=None, marker_set=None,
+                            ref="gait2354_walk/subject01_walk1_ik_osim46.mot", scaled=None,
+                            errors="gait2354_walk/subject01_walk1_ik_marker_errors.sto"),
+    "gait2354-generic": dict(model="gait2354_walk/gait2354_simbody.osim", trial="gait2354_walk/subject01_walk1.trc",
+                             setup="gait2354_walk/subject01_Setup_IK.xml", static="gait2354_walk/subject01_static.trc",
+                             marker_set="gait2354_walk/gait2354_Scale_MarkerSet.xml",
+                             ref="gait2354_walk/subject01_walk1_ik_osim46.mot",
+                             scaled="gait2354_walk/subject01_simbody.osim",
+                             errors="gait2354_walk/subject01_walk1_ik_marker_errors.sto"),
+    "rajagopal": dict(model="rajagopal_walk/subject_walk_scaled.osim", trial="rajagopal_walk/markers_walk.trc",
+                      setup="rajagopal_walk/ik_tasks_walk.xml", static="rajagopal_walk/static_walk_1.trc",
+                      marker_set=None, ref="rajagopal_walk/markers_walk_ik_osim46.mot", scaled=None,
+                      errors="rajagopal_walk/markers_walk_ik_marker_errors.sto"),
+}
+FLEXION = ("hip_flexion_r", "hip_flexion_l", "knee_angle_r", "knee_angle_l", "ankle_angle_r", "ankle_angle_l")
+
+
+def _value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("case", choices=sorted(CASES))
+    ap.add_argument("--method", default="filter", choices=("filter", "smoother"))
+    ap.add_argument("--calibration", default=None, choices=("all", "sensors", "off"))
+    ap.add_argument("--no-ik-setup", action="store_true")
+    ap.add_argument("--no-static", action="store_true")
+    ap.add_argument("--out", default=None, help="also write the result files here")
+    ap.add_argument("--config", default=None, help="a kinefuse --config file (option=value pairs are added to it)")
+    ap.add_argument("--offset-std", type=float, default=0.02, help="prior std of the segment offsets (m)")
+    ap.add_argument("--marker-std", type=float, default=0.02, help="prior std of the marker placements (m)")
+    ap.add_argument("options", nargs="*", help="[estimation] option=value pairs")
+    a = ap.parse_intermixed_args(argv)
+    c = CASES[a.case]
+    if not DATA.is_dir():
+        sys.exit(f"no shared data at {DATA} (set KINEFUSE_DATA)")
+    path = lambda key: None if c[key] is None else DATA / c[key]  # noqa: E731
+    osim = read_osim(path("model"))
+    if c["marker_set"]:
+        osim = read_marker_set(path("marker_set"), osim)
+    model = model_from_osim(osim, offset_std=a.offset_std, marker_std=a.marker_std)
+    model = replace(model, marker_set=None if c["marker_set"] is None else str(path("marker_set")))
+    overrides = {}
+    for kv in a.options:
+        key, _, val = kv.partition("=")
+        overrides[key] = _value(val)
+    setup = None if a.no_ik_setup else path("setup")
+    static = None if a.no_static else path("static")
+    with tempfile.TemporaryDirectory() as tmp:
+        config = Path(tmp) / "config.toml"  # the overrides as a user's --config file would give them
+        table = read_toml(a.config, "config file") if a.config else {}
+        table.setdefault("estimation", {}).update(overrides)
+        config.write_text(tomli_w.dumps(table))
+        options = load_options(model, config, a.calibration)
+        res = estimate(model, path("trial"), method=a.method, config=config, calibration=a.calibration,
+                       ik_setup=setup, static=static)
+    if a.out:
+        res.write(a.out)
+    s = res.summary
+    print(f"{a.case}: {len(res.time)} frames, {s['frames_per_second']:.1f} frames/s, method {a.method}, "
+          f"prior stds: offsets {a.offset_std} m, markers {a.marker_std} m, "
+          f"calibration {options.calibration}, ik setup {'no' if setup is None else 'yes'}, "
+          f"static {'no' if static is None else 'yes'}")
+    for n in res.notes:
+        print(f"  note: {n[:150]}")
+    ref = read_sto(path("ref"))
+    win = np.flatnonzero((res.time >= ref.time[0] - 1e-9) & (res.time <= ref.time[-1] + 1e-9))
+    print("coordinate: RMS difference from OpenSim IK (deg or mm) / kinefuse's mean std there")
+    flex = []
+    for col in ref.columns:
+        names = [n for n in res.names if n.endswith("." + col) and n.count(".") == 1]
+        if not names:
+            continue
+        trans = col.endswith(("_tx", "_ty", "_tz"))
+        scale = 1000.0 if trans else 180.0 / np.pi
+        want = ref.column(col) * scale if trans else np.radians(ref.column(col)) * scale
+        if len(ref.time) != len(win):
+            want = np.interp(res.time[win], ref.time, want)
+        d = np.sqrt(np.mean((res.value(names[0])[win] * scale - want) ** 2))
+        if col in FLEXION:
+            flex.append(d)
+        print(f"  {col:24s} {d:7.2f} / {np.mean(res.std(names[0])[win]) * scale:6.2f}")
+    if flex:
+        print(f"hip/knee/ankle flexion: max RMS difference {max(flex):.2f} deg")
+    used = [label_to_name(m) for m, w in read_ik_setup(path("setup")).marker_weights.items() if w > 0]
+    names, errors = res.marker_errors(path("trial"), used)  # the markers OpenSim's IK used: a task, and in the file
+    ours = marker_error_rms(errors[win])
+    theirs = read_sto(path("errors")).column("marker_error_RMS")
+    print(f"marker RMS (per frame, 3D, mean over frames, {len(names)} markers): kinefuse {1000 * np.mean(ours):.2f} mm, "
+          f"OpenSim {1000 * np.mean(theirs):.2f} mm")
+    if options.calibration != "off" and c["scaled"]:
+        scaled = load_model(DATA / c["scaled"])
+        body, sb = model.body, scaled.body
+        zero = np.zeros(body.ncoords)
+        ours = forward(body, zero, offsets=res.offsets()[-1]).p  # segment origins at the zero pose
+        prior = forward(body, zero).p
+        theirs = forward(sb, np.zeros(sb.ncoords)).p
+        print("segment: distance from its parent's joint centre at the zero pose (mm): generic prior / kinefuse / "
+              "OpenSim's scaled model")
+        for i, seg in enumerate(body.segments):
+            if seg.parent < 0 or seg.name not in sb.segment_names:
+                continue
+            k, pk = sb.segment_index(seg.name), sb.segment_index(body.segments[seg.parent].name)
+            length = lambda p, a, b: 1000 * np.linalg.norm(p[a] - p[b])  # noqa: E731
+            print(f"  {body.segments[seg.parent].name:>10s} -> {seg.name:10s} {length(prior, i, seg.parent):7.1f} / "
+                  f"{length(ours, i, seg.parent):7.1f} / {length(theirs, k, pk):7.1f}")
+
+if __name__ == "__main__":
+    main()
