@@ -254,7 +254,7 @@ def run_filter(
             initial = None
             if frame.m and not reinit and k > 0:
                 m_all = frame.m
-                frame, initial, dropped = _gate(frame, X, P, gates)
+                frame, initial, dropped = _gate(frame, X, P, gates, D)
                 for i in dropped:
                     rejected[sensors[i].name] += 1
                 # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
@@ -357,17 +357,27 @@ def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mea
         ball_cov[name][k] = P[np.ix_(idx, idx)] + Di @ Di.T
 
 
-def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float]
+def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], D: np.ndarray | None = None
           ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray, np.ndarray], list[int]]:
-    """Drop the readings whose normalised innovation ``r̃ᵀ S⁻¹ r̃`` (their block of ``S = H P̃ Hᵀ + I`` at
-    the prediction) exceeds the gate for their dimension. Returns the frame kept, ``measure`` at the
-    prediction for it, and the sensors dropped."""
+    """Drop the readings whose normalised innovation ``r̃ᵀ S⁻¹ r̃`` exceeds the gate for their dimension, ``S``
+    their block of the predictive covariance ``H P̃ Hᵀ + A Aᵀ + I`` at the prediction, with the parameters'
+    uncertainty in it even before they are estimated (``H`` then taken with their columns) and that of the
+    combinations held at their prior (``A = H D + ∂r/∂α``, ``D`` their effect on the state). Returns the frame
+    kept, ``measure`` at the prediction for it, and the sensors dropped."""
     r, H = frame.measure(X)
     HP = H @ P
+    full = frame if frame.use_params or not frame.layout.nparams else _Frame(frame.layout, frame.present, True)
+    Hg = H if full is frame else full.measure(X)[1]
+    HgP = HP if full is frame else Hg @ P
+    A = None
+    if frame.layout.G.shape[1]:
+        A = full.alpha_jacobian(X) + (Hg @ D if D is not None and D.shape[1] else 0.0)
     dropped = []
     for i, rows in frame.rows:
-        Hs = H[rows]
-        S = HP[rows] @ Hs.T + np.eye(rows.stop - rows.start)
+        Hs = Hg[rows]
+        S = HgP[rows] @ Hs.T + np.eye(rows.stop - rows.start)
+        if A is not None:
+            S += A[rows] @ A[rows].T
         try:
             nis = float(r[rows] @ np.linalg.solve(S, r[rows]))
         except np.linalg.LinAlgError:
