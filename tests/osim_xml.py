@@ -48,3 +48,42 @@ MODELS = {
     "arm26": "arm26_smoke/arm26.osim",
     "rajagopal_opensense": "opensense_imu/Rajagopal2015_opensense.osim",
 }
+
+
+def data(rel: str):
+    """The shared data file ``rel`` (a Path), or a skip when the shared data folder does not have it."""
+    import pytest
+
+    path = DATA / rel
+    if not path.exists():
+        pytest.skip(f"shared data file {path} not available (the shared data folder is absent)")
+    return path
+
+
+def opensim_module():
+    """The OpenSim bindings (logging errors only), or a skip without them."""
+    import pytest
+
+    opensim = pytest.importorskip("opensim", reason="OpenSim Python bindings not installed (oracle test)")
+    opensim.Logger.setLevelString("error")
+    return opensim
+
+
+def estimated_geometry(result, frame: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The offsets ``(S, 3)`` and each sensor's parameters at ``frame`` of a kinefuse Result: the estimate where
+    estimated, else the model's prior."""
+    model = result.model  # (what write_estimated_osim reads of a Result, so that stand-ins work too)
+    names = set(result.output.layout.params.names)
+    offsets = np.array(model.body.offsets, dtype=float)
+    for i, seg in enumerate(model.body.segment_names):
+        for c, ax in enumerate("xyz"):
+            if f"{seg}.offset.{ax}" in names:
+                offsets[i, c] = result.value(f"{seg}.offset.{ax}")[frame]
+    params = {}
+    for s in model.sensors:
+        p = np.array(s.mean, dtype=float)
+        for c, pn in enumerate(s.qualified_param_names()):
+            if pn in names:
+                p[c] = result.value(pn)[frame]
+        params[s.name] = p
+    return offsets, params

@@ -36,7 +36,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from osim_xml import DATA, MODELS
+from osim_xml import data as _data, opensim_module as _opensim, estimated_geometry
+from osim_xml import MODELS
 from osim_xml import vec as _v
 from osim_xml import vec3 as _vec3
 
@@ -56,19 +57,6 @@ ARM26 = MODELS["arm26"]
 SHORT_FRAMES = 40
 
 _ENV = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-
-
-def _data(rel: str) -> Path:
-    path = DATA / rel
-    if not path.exists():
-        pytest.skip(f"data file {path} not available (shared data folder absent)")
-    return path
-
-
-def _opensim():
-    opensim = pytest.importorskip("opensim", reason="OpenSim Python bindings not installed (oracle test)")
-    opensim.Logger.setLevelString("error")
-    return opensim
 
 
 def _one_line_error(excinfo, path: Path, *fragments: str) -> str:
@@ -134,25 +122,6 @@ def kinefuse_markers(model, values, offsets=None, params=None) -> dict[str, np.n
     q = np.array([float(values[n.split(".", 1)[1]]) for n in body.coord_names])
     kin = forward(body, q) if offsets is None else forward(body, q, offsets=offsets)
     return {s.name: s.predict(body, kin, s.mean if params is None else params[s.name]) for s in model.sensors}
-
-
-def estimated_geometry(result, frame: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The segment offsets and each sensor's parameters at ``frame``: the estimate where estimated, else the prior."""
-    model = result.model
-    names = set(result.output.layout.params.names)
-    offsets = np.array(model.body.offsets, dtype=float)
-    for i, seg in enumerate(model.body.segment_names):
-        for c, ax in enumerate("xyz"):
-            if f"{seg}.offset.{ax}" in names:
-                offsets[i, c] = result.value(f"{seg}.offset.{ax}")[frame]
-    params = {}
-    for s in model.sensors:
-        p = np.array(s.mean, dtype=float)
-        for c, pn in enumerate(s.qualified_param_names()):
-            if pn in names:
-                p[c] = result.value(pn)[frame]
-        params[s.name] = p
-    return offsets, params
 
 
 def written_vs_estimate(result, written: Path, frame: int = -1, poses: int = 3) -> float:

@@ -33,6 +33,7 @@ from kinefuse.io.osim import (
     read_osim,
 )
 from kinefuse.model.spec import SpecError
+from osim_xml import data as _data, opensim_module as _opensim
 from osim_xml import DATA, MODELS
 from osim_xml import coord as _coord, joint as _joint, pof as _pof, vec as _vec, vec3 as _vec3
 
@@ -48,25 +49,9 @@ COUNTS = {
 }
 
 
-def _data(rel: str) -> Path:
-    path = DATA / rel
-    if not path.exists():
-        pytest.skip(f"model file {path} not available (shared data folder absent)")
-    return path
-
-
-def _opensim():
-    opensim = pytest.importorskip("opensim", reason="OpenSim Python bindings not installed (oracle test)")
-    opensim.Logger.setLevelString("error")
-    return opensim
-
-
 # ----------------------------------------------------------------------------------------------------------
 # synthetic models
 # ----------------------------------------------------------------------------------------------------------
-
-
-
 
 
 def _body4(name: str, comps: str = "") -> str:

@@ -38,7 +38,7 @@ from kinefuse.io.sto import read_sto
 from kinefuse.model.kinematics import forward
 from kinefuse.model.spec import SpecError, load_spec
 from kinefuse.api import load_model
-from osim_xml import DATA
+from osim_xml import data as _data
 from osim_xml import MODELS as ALL_MODELS
 from osim_xml import coord as _coord, joint as _joint, vec as _vec, vec3 as _vec3
 
@@ -47,19 +47,9 @@ MODELS = {k: v for k, v in ALL_MODELS.items() if k != "rajagopal_opensense"}
 ARM26 = "arm26_smoke"
 
 
-def _data(rel: str) -> Path:
-    path = DATA / rel
-    if not path.exists():
-        pytest.skip(f"data file {path} not available (shared data folder absent)")
-    return path
-
-
 # ----------------------------------------------------------------------------------------------------------
 # a synthetic model (OpenSim 4 layout) with what the shared models lack
 # ----------------------------------------------------------------------------------------------------------
-
-
-
 
 
 def _body(name: str) -> str:
@@ -169,7 +159,6 @@ KEYS = list(MODELS) + ["synthetic"]
 # ----------------------------------------------------------------------------------------------------------
 # the oracle (OpenSim)
 # ----------------------------------------------------------------------------------------------------------
-
 
 
 def kinefuse_coordinates(model, values: dict[str, np.ndarray]) -> np.ndarray:

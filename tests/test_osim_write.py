@@ -37,6 +37,7 @@ from kinefuse.io.osim_model import kept_bodies
 from kinefuse.io.osim_write import NAME_SUFFIX, write_estimated_osim
 from kinefuse.model.kinematics import forward
 from kinefuse.model.spec import SpecError
+from osim_xml import data as _data, estimated_geometry
 from osim_xml import coord as _coord, pof as _pof, vec as _v, vec3 as _vec3
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -45,13 +46,6 @@ CASES = {
     "arm26": ("arm26_smoke/arm26.osim", "arm26_smoke/arm26_elbow_flex.trc"),
     "gait2354": ("gait2354_walk/subject01_simbody.osim", "gait2354_walk/subject01_walk1.trc"),
 }
-
-
-def _data(rel: str) -> Path:
-    path = DATA / rel
-    if not path.exists():
-        pytest.skip(f"data file {path} not available (shared data folder absent)")
-    return path
 
 
 @functools.cache
@@ -71,26 +65,6 @@ def _estimate_or_skip(case: str, calibration: str):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def estimated_geometry(result, frame: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The offsets ``(S, 3)`` and each sensor's parameters at ``frame``: the estimate where estimated, else the
-    model's prior."""
-    model = result.model
-    names = set(result.output.layout.params.names)
-    offsets = np.array(model.body.offsets, dtype=float)
-    for i, seg in enumerate(model.body.segment_names):
-        for c, ax in enumerate("xyz"):
-            if f"{seg}.offset.{ax}" in names:
-                offsets[i, c] = result.value(f"{seg}.offset.{ax}")[frame]
-    params = {}
-    for s in model.sensors:
-        p = np.array(s.mean, dtype=float)
-        for c, pn in enumerate(s.qualified_param_names()):
-            if pn in names:
-                p[c] = result.value(pn)[frame]
-        params[s.name] = p
-    return offsets, params
-
-
 def reread_error(result, written: Path, frame: int) -> float:
     """Max |prior of the written file - estimate| over offsets and marker positions."""
     offsets, params = estimated_geometry(result, frame)
@@ -102,7 +76,6 @@ def reread_error(result, written: Path, frame: int) -> float:
     for s in again.sensors:
         err = max(err, float(np.abs(s.mean - params[s.name]).max()))
     return err
-
 
 
 def opensim_error(result, written: Path, frame: int, poses: int = 10) -> float:
@@ -225,9 +198,6 @@ def test_nothing_estimated_writes_the_original_geometry(case, tmp_path):
 # ----------------------------------------------------------------------------------------------------------
 # what the shared files do not have: a stand-in Result on synthetic models
 # ----------------------------------------------------------------------------------------------------------
-
-
-
 
 
 def _axis(name: str, coord: str, axis, fn: str) -> str:
