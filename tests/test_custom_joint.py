@@ -288,3 +288,21 @@ def test_a_knee_with_a_sliding_centre_is_estimated_end_to_end():
         e = res.value(c) - sim.truth[:, sim.truth_columns.index(c)]
         assert np.degrees(np.sqrt(np.mean(e[late] ** 2))) < tol, c
         assert 0.6 < np.sqrt(np.mean((e / res.std(c))[late] ** 2)) < 1.5, c
+
+
+def test_one_value_knot_search_is_the_vectorised_one_step_for_step():
+    """The filter evaluates a spline at one value per frame through a plain-Python search; it must pick the
+    interval the vectorised search (OpenSim's tie-breaking) picks, at knots, ends, beyond them and for NaN."""
+    rng = np.random.default_rng(7)
+    for n in (3, 4, 7, 12, 33):
+        xs = np.sort(rng.uniform(-2, 2, n))
+        xs[1:] = np.maximum(xs[1:], xs[:-1] + 1e-3)  # strictly increasing
+        probes = np.concatenate([xs, (xs[1:] + xs[:-1]) / 2, rng.uniform(-3, 3, 50), [np.nan, -np.inf, np.inf]])
+        many = fn._interval(xs, probes)
+        one = [fn._interval(xs, np.float64(v)) for v in probes]
+        assert all(np.ndim(k) == 0 for k in one)
+        np.testing.assert_array_equal(np.array(one), many)
+        spline = fn.Spline(tuple(xs), tuple(rng.normal(size=n)))
+        for order in range(4):
+            np.testing.assert_array_equal(np.array([spline(v, order) for v in probes[:-3]]),
+                                          spline(probes[:-3], order))

@@ -99,6 +99,8 @@ def _interval(x: np.ndarray, v: np.ndarray) -> np.ndarray:
     n = len(x)
     if n < 3:
         return np.zeros(v.shape, dtype=np.intp)
+    if v.ndim == 0:  # one value (a frame of the filter): the same search in plain Python, a tenth of the time
+        return np.intp(_interval_one(x.tolist(), float(v)))
     lo = np.zeros(v.shape, dtype=np.intp)
     hi = np.full(v.shape, n, dtype=np.intp)
     k = np.zeros(v.shape, dtype=np.intp)
@@ -115,6 +117,21 @@ def _interval(x: np.ndarray, v: np.ndarray) -> np.ndarray:
         lo = np.where(todo & above, kk, lo)
         todo &= ~hit
     return np.clip(k, 0, n - 2)
+
+
+def _interval_one(x: list[float], v: float) -> int:
+    """:func:`_interval` for one value, step for step (a NaN, which compares false, stops at the first probe)."""
+    n = len(x)
+    lo, hi = 0, n
+    for _ in range(4 * n + 8):
+        kk = (lo + hi) // 2
+        if v < x[min(kk, n - 1)]:
+            hi = kk
+        elif v > x[min(kk + 1, n - 1)]:
+            lo = kk
+        else:
+            return min(max(kk, 0), n - 2)
+    return 0
 
 
 def _ends(v: np.ndarray, x: np.ndarray, out: np.ndarray, at0, at1, out0, out1) -> np.ndarray:
