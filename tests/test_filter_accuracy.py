@@ -287,3 +287,21 @@ def test_anatomical_angles_of_the_shoulder(arm_run):
     assert np.degrees(np.sqrt(np.mean(err[late] ** 2, 0))).max() < 1.0
     z = np.sqrt(np.mean((err / sd)[sim.time >= sim.time[-1] / 2] ** 2, 0))
     assert np.all((z > 0.5) & (z < 2.0)), z
+
+
+def test_outlier_probability_zero_is_no_gate_and_a_tiny_one_still_gates(tmp_path):
+    """p = 0 uses every reading; p = 1e-300 is the exact chi-square quantile (about 1388 for a 3-component
+    reading: 1 - 1e-300 rounds to 1, so the quantile is taken as a survival quantile), a gate that a 30 cm
+    glitch on a 2 mm-noise sensor still fails."""
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=4.0, rate=50.0, seed=5))
+    rec = _corrupt(sim, [model.sensor("hand_pose")], slice(100, 110), shift=np.array([0.3, 0.0, 0.0]),
+                   turn=np.array([0.0, 0.0, 1.0]))
+    results = {}
+    for p in ("0", "1e-300"):
+        cfg = tmp_path / f"p{p}.toml"
+        cfg.write_text(f"[estimation]\noutlier_probability = {p}\n")
+        results[p] = estimate(model, rec, config=cfg).summary["rejected"]
+    assert results["0"] == {}
+    assert results["1e-300"].get("hand_pose", 0) >= 10
+

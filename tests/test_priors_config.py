@@ -85,3 +85,15 @@ def test_a_bad_priors_table_is_a_one_line_error(arm_recording, tmp_path, text, m
         estimate("arm7", arm_recording, config=cfg)
     assert message in str(e.value)
     assert str(e.value).startswith(str(cfg)) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("value, ok", [(0, True), (1e-300, True), (0.5, True), (1, False), (-1e-3, False)])
+def test_outlier_probability_zero_is_no_gate_and_one_is_refused(value, ok):
+    from kinefuse.estimation.options import parse_options
+
+    if ok:
+        assert parse_options({"outlier_probability": value}, "c.toml").outlier_probability == value
+    else:
+        with pytest.raises(SpecError, match="c.toml: estimation.outlier_probability"):
+            parse_options({"outlier_probability": value}, "c.toml")
+

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # (scipy.stats would add a second to every start-up)
 from threadpoolctl import threadpool_limits
 
 from ..model.body import Body
@@ -233,7 +233,8 @@ def run_filter(
         last_reinit = -(10**9)
         all_rejected = 0  # consecutive frames with at least half of their readings rejected
         rejected = {s.name: 0 for s in sensors}
-        gates = {d: float(chi2.ppf(1 - options.outlier_probability, d)) for d in {s.tangent_dim for s in sensors}}
+        # the chi-square quantile 1 - p, computed as the survival quantile: exact for tiny p, infinite for p = 0
+        gates = {d: float(chdtri(d, options.outlier_probability)) for d in {s.tangent_dim for s in sensors}}
         good = (X0, P0)
         reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
         # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))

@@ -48,7 +48,7 @@ class EstimationOptions:
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
-    its number of components; every rejection is counted in summary.json"""
+    its number of components; every rejection is counted in summary.json. 0: no gate (every reading is used)"""
     divergence_nis: float = 25.0
     """a frame is inconsistent when its normalised innovation squared per reading component exceeds this"""
     divergence_frames: int = 20
@@ -98,6 +98,10 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
             values[key] = value
         elif key in ("offset_drift", "sensor_drift"):
             values[key] = number(w, table, key, nonneg=True)
+        elif key == "outlier_probability":
+            values[key] = number(w, table, key, nonneg=True)
+            if values[key] >= 1:
+                raise w.err(key, f"must be below 1 (0: no gate), got {value!r}")
         else:
             values[key] = number(w, table, key, positive=True)
     return replace(base or EstimationOptions(), **values)
