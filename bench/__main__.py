@@ -51,6 +51,7 @@ METHODS = {
     "biorbd-ik": ("biorbd", "gait2354", "InverseKinematics, least squares"),
     "opensim-solver": ("opensim", "gait2354", "InverseKinematicsSolver loop"),
     "opensim-tool": ("opensim", "gait2354", "InverseKinematicsTool, whole (loading, writing)"),
+    "kinefuse-startup": ("kinefuse", "gait2354", "start-up: import, .osim model build, first frame (s)"),
     "kinefuse-arm7": ("kinefuse", "arm7 simulated", "filter, calibration on"),
     "kinefuse-fullbody": ("kinefuse", "fullbody simulated", "filter, calibration on"),
 }
@@ -159,12 +160,39 @@ def _opensim(method: str, repeats: int) -> dict:
             "flexion": None}  # (the solver's answer: the row above)
 
 
+def _startup(frame_file: Path) -> dict:
+    """Seconds from a fresh process's first kinefuse import to the first frame's estimate (model from .osim)."""
+    t0 = time.perf_counter()
+    import kinefuse
+
+    res = kinefuse.estimate(kinefuse.load_model(G / "subject01_simbody.osim"), frame_file, calibration="off")
+    seconds = time.perf_counter() - t0
+    assert len(res.time) == 1
+    return {"frames": 1, "seconds": seconds}
+
+
+def _one_frame_trc(path: Path) -> Path:
+    """The walk's first frame as a TRC file of its own (header updated)."""
+    lines = (G / "subject01_walk1.trc").read_text().splitlines()
+    head, rows = lines[:5], [r for r in lines[5:] if r.strip()][:1]
+    cells = head[2].split("\t")
+    cells[2] = cells[7] = "1"  # NumFrames, OrigNumFrames
+    head[2] = "\t".join(cells)
+    path.write_text("\n".join(head + rows) + "\n")
+    return path
+
+
 def run_one(method: str, repeats: int, quick: bool) -> dict:
     """One method in this process: its measurements as a dict (``fps``: one per repeat)."""
     tool, case, _ = METHODS[method]
     if case == "gait2354" and not G.is_dir():
         return {"skipped": f"no shared data at {DATA}"}
-    if method.startswith("kinefuse-") and case == "gait2354":
+    if method == "kinefuse-startup":
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            out = _startup(_one_frame_trc(Path(tmp) / "first.trc"))
+    elif method.startswith("kinefuse-") and case == "gait2354":
         out = _kinefuse_gait("off" if method == "kinefuse-off" else "all", repeats)
     elif method in ("kinefuse-arm7", "kinefuse-fullbody"):
         out = _kinefuse_sim(method.split("-")[1], repeats, 2.0 if quick else 10.0)
@@ -204,6 +232,11 @@ def table(results: dict[str, dict]) -> list[str]:
         if "skipped" in r:
             rows.append(f"| {m} | {case} | {what} | | skipped: {r['skipped']} | | | | |")
             continue
+        if "startup" in r:
+            t = r["startup"]
+            rows.append(f"| {m} | {case} | {what} | 1 | {statistics.median(t):.2f} s ({min(t):.2f}-{max(t):.2f}) | "
+                        f"| {r['peak_mib']:.0f} | | |")
+            continue
         med = statistics.median(r["fps"])
         ratio = ""
         if case == "gait2354" and base and not m.startswith("kinefuse"):
@@ -229,8 +262,16 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     results = {}
     for m in METHODS:
-        results[m] = _child(m, repeats, a.quick)
+        if m == "kinefuse-startup":  # a fresh process each time: the start-up is what a process pays once
+            runs = [_child(m, 1, a.quick) for _ in range(repeats)]
+            results[m] = next((r for r in runs if "skipped" in r), None) or {
+                "frames": 1, "startup": [r["seconds"] for r in runs], "peak_mib": max(r["peak_mib"] for r in runs)}
+        else:
+            results[m] = _child(m, repeats, a.quick)
         r = results[m]
+        if "startup" in r:
+            print(f"{m:18s} {statistics.median(r['startup']):8.2f} s", flush=True)
+            continue
         print(f"{m:18s} " + (f"skipped: {r['skipped']}" if "skipped" in r else
                               f"{statistics.median(r['fps']):8.1f} frames/s  peak {r['peak_mib']:.0f} MiB"), flush=True)
     rows = table(results)
@@ -252,7 +293,8 @@ def _page(rows: list[str], repeats: int, quick: bool, seconds: float) -> str:
         f"{platform.python_version()}, {platform.machine()}, {os.cpu_count()} CPUs, one BLAS thread per process, "
         f"{repeats} repeat(s) per method, {seconds:.0f} s in all). Every method ran in its own process in this one "
         "run; frames/s is the estimator loop (no file I/O, no model loading) except for `opensim-tool`, the whole "
-        "tool as a user runs it. `kinefuse off / all ÷ it` is kinefuse's median frames/s (calibration off, on) "
+        "tool as a user runs it, and `kinefuse-startup`, seconds from a fresh process's `import kinefuse` to the first "
+        "frame's estimate (the .osim model read and built; median of fresh processes). `kinefuse off / all ÷ it` is kinefuse's median frames/s (calibration off, on) "
         "over the peer's. Marker RMS: per frame, the RMS over the markers of the model-to-measured distance, "
         "averaged over the frames OpenSim's reference run solved (0.4-1.6 s; OpenSim's `marker_error_RMS`, its rows "
         "show that stored run). "

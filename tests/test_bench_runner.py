@@ -24,12 +24,14 @@ def test_quick_run_writes_the_table(tmp_path):
     rows = {line.split("|")[1].strip(): line for line in page.splitlines()
             if line.startswith("| ") and not line.startswith("| method")}
     assert set(rows) == {"kinefuse-off", "kinefuse-all", "biorbd-ekf", "biorbd-ik", "opensim-solver",
-                         "opensim-tool", "kinefuse-arm7", "kinefuse-fullbody"}
+                         "opensim-tool", "kinefuse-startup", "kinefuse-arm7", "kinefuse-fullbody"}
     for name in ("kinefuse-arm7", "kinefuse-fullbody"):  # need nothing outside the repository
         assert "skipped" not in rows[name] and "| 200 |" in rows[name], rows[name]
     assert "skipped: --quick" in rows["opensim-tool"]
     if (DATA / "gait2354_walk").is_dir():
         assert "| 151 |" in rows["kinefuse-off"] and "| 151 |" in rows["kinefuse-all"]
+        seconds = float(rows["kinefuse-startup"].split("|")[5].split()[0])
+        assert seconds > 0  # (measured, not judged: no timing is asserted)
     for name in ("biorbd-ekf", "biorbd-ik", "opensim-solver"):
         cells = [c.strip() for c in rows[name].split("|")]
         assert "skipped" in rows[name] or (cells[4] == "151" and float(cells[5].split()[0]) > 0), rows[name]
