@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import copy
+import fnmatch
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +89,6 @@ def load_model(source: str | Path | dict) -> Model:
     return build_model(load_spec(source))
 
 
-__all__ = ["Model", "SENSOR_TYPES", "SpecError", "build_model", "load_model", "register_sensor_type"]
 
 
 def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
@@ -95,11 +97,6 @@ def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
     ``"*ASIS"``, ``"*"``) to the placement std (m) of the sensors they match, ``offset_std`` segment-name
     patterns to the offset std (m). Later patterns win over earlier ones. A pattern that matches nothing, or
     a sensor without a placement, is a one-line :class:`SpecError` (``where`` names the table)."""
-    import copy
-    import fnmatch
-    import math
-    from dataclasses import replace
-
     raw = copy.deepcopy(model.raw)
     if not raw.get("segments"):
         raise SpecError(f"{where}: needs a model built from a spec (TOML or .osim)")
@@ -119,3 +116,7 @@ def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
                 t[key] = float(std)
     new = build_model(parse_spec(raw, source=model.source))
     return replace(new, marker_set=model.marker_set)
+
+
+__all__ = ["Model", "SENSOR_TYPES", "SpecError", "build_model", "load_model", "register_sensor_type",
+           "with_prior_stds"]
