@@ -268,7 +268,9 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     Recording objects or paths (CSV, TRC, C3D, OpenSense ``.sto``, ``*.map.toml``), fused on one timeline. ``lab_axes`` turns marker files' lab axes into the model's (e.g.
     ``("x", "z", "-y")`` for a Z-up lab and a Y-up model; default: a ``[recording] lab_axes`` entry of the
     ``config`` file, else the file's axes as they are). ``ik_setup``: an OpenSim IK setup XML whose marker
-    weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`).
+    weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`); as
+    OpenSim's IK, it then has no outlier gate unless the model's or the config's ``[estimation]`` sets
+    ``outlier_probability`` (an ``options`` object given here is used as it is).
     ``static``: a static trial (the subject standing still) estimated first, by the smoother; the movement
     trial starts from its posterior calibration (means and their full covariance). ``marker_set``: an OpenSim
     marker set file added to an ``.osim`` model (see :func:`load_model`).
