@@ -23,16 +23,9 @@ from kinefuse.estimation.options import EstimationOptions
 from kinefuse.sensors import load_model
 from kinefuse.sim.simulate import SimOptions, simulate
 
+from common import option_value  # (bench/, the script's folder, is on sys.path)
+
 MODEL = Path(__file__).with_name("models") / "hand_lever.toml"
-
-
-def _value(text: str):
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
 
 
 def main() -> None:
@@ -51,7 +44,7 @@ def main() -> None:
         path = Path(tmp) / "hand_lever.toml"
         path.write_text(text)
         model = load_model(path)
-    opts = EstimationOptions(**{k: _value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
+    opts = EstimationOptions(**{k: option_value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
     sim = simulate(model, SimOptions(duration=a.duration, rate=60.0, seed=a.seed, miscalibrate=False))
     res = estimate(model, sim.recording, method=a.method, options=opts)
     late = sim.time >= sim.time[-1] / 2

@@ -44,6 +44,8 @@ from kinefuse.io.sto import read_sto
 from kinefuse.model.kinematics import forward
 from kinefuse.model.spec import read_toml
 
+from common import option_value  # (bench/, the script's folder, is on sys.path)
+
 DATA = Path(os.environ.get("KINEFUSE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 CASES = {
     "gait2354-scaled": dict(model="gait2354_walk/subject01_simbody.osim", trial="gait2354_walk/subject01_walk1.trc",
@@ -62,15 +64,6 @@ CASES = {
                       errors="rajagopal_walk/markers_walk_ik_marker_errors.sto"),
 }
 FLEXION = ("hip_flexion_r", "hip_flexion_l", "knee_angle_r", "knee_angle_l", "ankle_angle_r", "ankle_angle_l")
-
-
-def _value(text: str):
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -98,7 +91,7 @@ def main(argv: list[str] | None = None) -> None:
     overrides = {}
     for kv in a.options:
         key, _, val = kv.partition("=")
-        overrides[key] = _value(val)
+        overrides[key] = option_value(val)
     setup = None if a.no_ik_setup else path("setup")
     static = None if a.no_static else path("static")
     with tempfile.TemporaryDirectory() as tmp:
