@@ -87,3 +87,16 @@ def estimated_geometry(result, frame: int) -> tuple[np.ndarray, dict[str, np.nda
                 p[c] = result.value(pn)[frame]
         params[s.name] = p
     return offsets, params
+
+
+def trc_subset(src, dst, frames: int):
+    """The first ``frames`` frames of the TRC file ``src`` written to ``dst`` (NumFrames and OrigNumFrames set
+    to ``frames``), for short runs; returns ``dst``."""
+    lines = src.read_text().splitlines()
+    head, rows = lines[:5], [r for r in lines[5:] if r.strip()][:frames]
+    cells = head[2].split("\t")
+    cells[2] = cells[7] = str(frames)  # NumFrames, OrigNumFrames
+    head[2] = "\t".join(cells)
+    dst.write_text("\n".join(head + rows) + "\n")
+    return dst
+

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from osim_xml import trc_subset
+
 from kinefuse.analysis.markers import marker_error_rms
 from kinefuse.api import estimate, load_model
 from kinefuse.io.ik_setup import apply_ik_setup, read_ik_setup
@@ -150,21 +152,10 @@ def test_cli_ik_setup_and_its_errors(tmp_path):
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "from_file" in proc.stderr
 
 
-def _trc_subset(src: Path, dst: Path, frames: int) -> Path:
-    """The first ``frames`` frames of a TRC file (header updated), for short runs."""
-    lines = src.read_text().splitlines()
-    head, rows = lines[:5], [r for r in lines[5:] if r.strip()][:frames]
-    cells = head[2].split("\t")
-    cells[2] = cells[7] = str(frames)  # NumFrames, OrigNumFrames
-    head[2] = "\t".join(cells)
-    dst.write_text("\n".join(head + rows) + "\n")
-    return dst
-
-
 def test_with_an_ik_setup_there_is_no_outlier_gate_unless_the_config_sets_one(tmp_path):
     """OpenSim's problem has no outlier gate; with 1 cm/sqrt(w) noise, misplaced markers would look like
     outliers (rajagopal_walk loses whole legs that way). An explicit outlier_probability still applies."""
-    trc = _trc_subset(shared(G, "subject01_walk1.trc"), tmp_path / "walk40.trc", 40)
+    trc = trc_subset(shared(G, "subject01_walk1.trc"), tmp_path / "walk40.trc", 40)
     model, setup = shared(G, "subject01_simbody.osim"), shared(G, "subject01_Setup_IK.xml")
     plain = estimate(model, trc, calibration="off", ik_setup=setup)
     assert plain.summary["rejected"] == {}
@@ -177,8 +168,8 @@ def test_with_an_ik_setup_there_is_no_outlier_gate_unless_the_config_sets_one(tm
 def test_the_static_trial_uses_the_markers_the_ik_setup_leaves_out(tmp_path):
     """A marker without an IK task is not used in the movement trial, as in OpenSim, but the static trial (the
     calibration) uses it; without a static trial it is not in the model at all."""
-    walk = _trc_subset(shared(G, "subject01_walk1.trc"), tmp_path / "walk30.trc", 30)
-    static = _trc_subset(shared(G, "subject01_static.trc"), tmp_path / "static30.trc", 30)
+    walk = trc_subset(shared(G, "subject01_walk1.trc"), tmp_path / "walk30.trc", 30)
+    static = trc_subset(shared(G, "subject01_static.trc"), tmp_path / "static30.trc", 30)
     text = shared(G, "subject01_Setup_IK.xml").read_text()
     start = text.index('<IKMarkerTask name="R.ASIS">')
     end = text.index("</IKMarkerTask>", start)

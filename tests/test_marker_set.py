@@ -37,7 +37,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from osim_xml import data as _data, opensim_module as _opensim, estimated_geometry
-from osim_xml import MODELS
+from osim_xml import MODELS, trc_subset
 from osim_xml import vec as _v
 from osim_xml import vec3 as _vec3
 
@@ -406,11 +406,7 @@ def short_walk(tmp_path_factory) -> Path:
     src = _data(WALK)
     lines = src.read_text().splitlines(keepends=True)
     assert lines[5].strip() == "" and lines[6].split("\t")[0] == "1"
-    cells = lines[2].split("\t")
-    cells[2] = str(SHORT_FRAMES)
-    path = tmp_path_factory.mktemp("marker_set") / "walk40.trc"
-    path.write_text("".join(lines[:2] + ["\t".join(cells)] + lines[3:6 + SHORT_FRAMES]))
-    return path
+    return trc_subset(src, tmp_path_factory.mktemp("marker_set") / "walk40.trc", SHORT_FRAMES)
 
 
 @pytest.fixture(scope="module")
