@@ -30,7 +30,8 @@ from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
 from .assemble import stack
 from .layout import StateLayout, build_params
-from .observability import unobservable_basis
+from .observability import (coordinate_rank, describe, readable_combinations, release_by_dynamics,
+                            unobservable_basis)
 from .options import EstimationOptions
 from .reparam import reparameterise, rotation_blocks
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
@@ -79,12 +80,21 @@ class FrameTrace:
 def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions) -> StateLayout:
     params = build_params(body, sensors, options.calibration, options.offset_drift, options.sensor_drift)
     N, G, desc = unobservable_basis(body, sensors, params)
+    if options.observability == "window":
+        N2, G2 = release_by_dynamics(body, sensors, params, N, G)
+        if G2.shape[1] < G.shape[1]:
+            N, G, desc = N2, G2, [describe(params, c) for c in readable_combinations(G2)]
+    rank = coordinate_rank(body, sensors, params)
+    if rank < body.ncoords:
+        desc = [f"one frame's readings fix only {rank} of the {body.ncoords} coordinate directions (e.g. inertial "
+                "sensors never fix the root's position); the calibration starts at the first frame that fixes "
+                "those"] + list(desc)
     if not options.hold_unobservable:
         m = len(params.names)
         desc = [d.replace("; it is held at its prior", "; it is estimated all the same (hold_unobservable = false)")
                 for d in desc]
         N, G = np.eye(m), np.zeros((m, 0))
-    return StateLayout(body, sensors, params, N, G, tuple(desc))
+    return StateLayout(body, sensors, params, N, G, tuple(desc), rank)
 
 
 def initial_state(layout: StateLayout, options: EstimationOptions,
@@ -176,12 +186,15 @@ def group_rows(frame: _Frame, groups: list[list[tuple[str, slice]]]):
 
 
 def determines_coordinates(layout: StateLayout, frame: _Frame, X: np.ndarray) -> bool:
-    """Whether the frame's readings alone fix every coordinate (full column rank of ``∂r/∂θ``)."""
-    if frame.m < layout.n:
+    """Whether the frame's readings alone fix every coordinate direction that the model's sensors can fix in one
+    frame (the column rank of ``∂r/∂θ`` reaches :attr:`StateLayout.coordinate_rank`, which is ``n`` unless, as
+    with inertial sensors alone, some directions are never fixed by one frame)."""
+    need = layout.n if layout.coordinate_rank is None else layout.coordinate_rank
+    if need == 0 or frame.m < need:
         return False
     _, H = frame.measure(X)
     sv = np.linalg.svd(H[:, : layout.n], compute_uv=False)
-    return bool(sv.size and sv.min() > 1e-6 * sv.max())
+    return bool(sv.size and sv.max() > 0 and np.sum(sv > 1e-6 * sv.max()) >= need)
 
 
 def run_filter(

@@ -42,6 +42,10 @@ class StateLayout:
     N: np.ndarray  # (m_p, r) observable basis, whitened coordinates
     G: np.ndarray  # (m_p, g) unobservable basis
     warnings: tuple[str, ...] = ()
+    # how many coordinate directions the sensors can fix in one frame when all are present, at a generic state
+    # (None: all n). Below n when some coordinates are never fixed by one frame's readings: with inertial
+    # sensors only, the root's position and (without a magnetometer) its heading.
+    coordinate_rank: int | None = None
 
     @property
     def n(self) -> int:

@@ -70,6 +70,83 @@ def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamInd
     return N, G, [describe(params, c) for c in readable_combinations(G)]
 
 
+def _poly(tau: np.ndarray, degree: int, half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Monomials ``tau**d`` (d = 0..degree) at ``tau = t / half`` and their first and second time derivatives."""
+    d = np.arange(degree + 1)
+    p0 = tau[:, None] ** d
+    p1 = np.where(d >= 1, d * tau[:, None] ** np.maximum(d - 1, 0), 0.0) / half
+    p2 = np.where(d >= 2, d * (d - 1) * tau[:, None] ** np.maximum(d - 2, 0), 0.0) / half**2
+    return p0, p1, p2
+
+
+def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, N: np.ndarray, G: np.ndarray,
+                        windows: int = 12, frames: int = 9, span: float = 0.4, degree: int = 5, seed: int = 2,
+                        tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Release the combinations of ``G`` that inertial sensors determine through time.
+
+    :func:`unobservable_basis` lets every frame's ``θ, θ', θ''`` move independently. For markers that is exact
+    (their readings do not depend on rates), but gyroscopes and accelerometers read rates and accelerations,
+    which must be the derivatives of the coordinates: a gyroscope's rotation or bias that one frame's rates
+    absorb is fixed over a few frames by the orientation the accelerometers see. Here the coordinates of a
+    window of ``frames`` frames over ``span`` seconds follow a random cubic trajectory, and the change that may
+    absorb a parameter is a polynomial of ``degree`` in time per coordinate, with its derivatives; the
+    combinations of ``G`` whose information so stacked exceeds ``tol`` times the largest are moved to ``N``.
+    A combination absorbed exactly (no coordinate change, or a constant one) stays in ``G``. Models without
+    rate-dependent sensors are returned unchanged."""
+    if G.shape[1] == 0 or not any({"qd", "qdd"} & set(s.blocks) for s in sensors):
+        return N, G
+    n, m_p = body.ncoords, len(params.names)
+    rng = np.random.default_rng(seed)
+    half = span / 2
+    tau = np.linspace(-1.0, 1.0, frames)
+    p0, p1, p2 = _poly(tau, degree, half)
+    info = np.zeros((m_p, m_p))
+    eye = np.eye(n)
+    for _ in range(windows):
+        q0, qd0, qdd0 = _random_state(body, rng)
+        jerk = rng.normal(0, 20.0, n)
+        Hc, Hw = [], []
+        for i, s in enumerate(tau * half):
+            state = FrameState(q0 + qd0 * s + qdd0 * s**2 / 2 + jerk * s**3 / 6, qd0 + qdd0 * s + jerk * s**2 / 2,
+                               qdd0 + jerk * s, body.offsets)
+            Hx, Hp = parameter_jacobians(body, sensors, params, state)
+            Hc.append(Hx[:, :n] @ np.kron(eye, p0[i]) + Hx[:, n:2 * n] @ np.kron(eye, p1[i])
+                      + Hx[:, 2 * n:] @ np.kron(eye, p2[i]))
+            Hw.append(Hp)
+        Hc_all, Hw_all = np.concatenate(Hc), np.concatenate(Hw)
+        U, sv, _ = np.linalg.svd(Hc_all, full_matrices=False)
+        U = U[:, sv > sv.max() * 1e-10] if sv.size and sv.max() > 0 else U[:, :0]
+        Hperp = Hw_all - U @ (U.T @ Hw_all)
+        info += Hperp.T @ Hperp
+    top = max(float(np.linalg.eigvalsh(info).max()), 1e-300)
+    evals, V = np.linalg.eigh(G.T @ info @ G)
+    free = evals > tol * top
+    return np.concatenate([N, G @ V[:, free]], 1), G @ V[:, ~free]
+
+
+def coordinate_rank(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 5, seed: int = 1,
+                    tol: float = 1e-6) -> int:
+    """How many directions of the coordinates ``θ`` one frame's readings fix when every sensor is present, at
+    generic states (the largest rank of the whitened ``∂r/∂θ`` over ``frames`` random configurations, rates and
+    accelerations; the relative tolerance is the filter's start-up test). It is ``n`` for markers and pose
+    sensors that see every segment; inertial sensors never fix the root's position, and without a magnetometer
+    not its heading either."""
+    n = body.ncoords
+    if not sensors:
+        return 0
+    rng = np.random.default_rng(seed)
+    best = 0
+    for _ in range(frames):
+        q, qd, qdd = _random_state(body, rng)
+        Hx, _ = parameter_jacobians(body, sensors, params, FrameState(q, qd, qdd, body.offsets))
+        sv = np.linalg.svd(Hx[:, :n], compute_uv=False)
+        if sv.size and sv.max() > 0:
+            best = max(best, int(np.sum(sv > tol * sv.max())))
+        if best == n:
+            break
+    return best
+
+
 def readable_combinations(G: np.ndarray) -> list[np.ndarray]:
     """A basis of span(G) in reduced row-echelon form: each combination led by one parameter (pivoted QR),
     which reads better than the arbitrary eigenvectors. Used only to describe the combinations."""

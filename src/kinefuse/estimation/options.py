@@ -57,6 +57,13 @@ class EstimationOptions:
     """hold the parameter combinations no data can determine at their prior (see
     ``kinefuse.estimation.observability``); False estimates them like the rest, as a literal transcription of
     the paper would (kept for comparison: the filter then drifts and grows overconfident along them)"""
+    observability: str = "frame"
+    """how the combinations to hold are found: ``frame`` lets every frame's coordinates, rates and accelerations
+    move independently (exact for markers and pose sensors; for gyroscopes and accelerometers it also holds
+    combinations that are determined only through time, such as a gyroscope's bias); ``window`` then releases
+    those that a few frames determine when rates must be the derivatives of the coordinates
+    (:func:`~kinefuse.estimation.observability.release_by_dynamics`). ``window`` is more accurate on the real
+    ring_chain IMUs but overconfident on simulated IMU-only data (docs/imu.md); ``frame`` is the default"""
     calibration: Calibration = "all"
     """which parameters are estimated: every one with a nonzero prior std (``all``), the sensors' only
     (``sensors``), or none (``off``: all held at their prior means)"""
@@ -66,6 +73,8 @@ class EstimationOptions:
             raise SpecError(f"estimation option information_at: must be prediction or optimum, got {self.information_at!r}")
         if self.calibration not in ("all", "sensors", "off"):
             raise SpecError(f"estimation option calibration: must be all, sensors or off, got {self.calibration!r}")
+        if self.observability not in ("frame", "window"):
+            raise SpecError(f"estimation option observability: must be frame or window, got {self.observability!r}")
 
 
 _INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes"}
@@ -87,6 +96,10 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
         elif key == "hold_unobservable":
             if not isinstance(value, bool):
                 raise w.err(key, f"must be true or false, got {value!r}")
+            values[key] = value
+        elif key == "observability":
+            if value not in ("frame", "window"):
+                raise w.err(key, f"must be frame or window, got {value!r}")
             values[key] = value
         elif key == "calibration":
             if value not in ("all", "sensors", "off"):

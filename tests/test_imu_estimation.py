@@ -1,0 +1,135 @@
+"""Inertial sensors in the estimator: start-up and observability with gyroscopes and accelerometers only.
+
+The model is docs/models/ring_chain.toml (the ring_chain mechanical chain: free base, spherical joint, a hinge on
+a two-axis play joint, two more hinges; an IMU per segment), cut to its accelerometers and gyroscopes as
+bench/accuracy_ring_chain.py cuts it. No shared data is needed: the readings are simulated.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kinefuse.api import estimate
+from kinefuse.estimation.filter import build_layout, build_params
+from kinefuse.estimation.observability import coordinate_rank, release_by_dynamics, unobservable_basis
+from kinefuse.estimation.options import EstimationOptions, parse_options
+from kinefuse.model.spec import SpecError
+from kinefuse.sensors import load_model
+from kinefuse.sim.simulate import SimOptions, simulate
+
+MODEL = Path(__file__).resolve().parents[1] / "docs" / "models" / "ring_chain.toml"
+
+
+def ring_chain(kinds: tuple[str, ...]):
+    """The ring_chain model with only the sensors of ``kinds`` (acc, gyr, mag, marker), and no [estimation]."""
+    spec = tomllib.loads(MODEL.read_text())
+    spec["sensors"] = [s for s in spec["sensors"]
+                       if (s["type"] == "marker" and "marker" in kinds) or s["name"].rsplit("_", 1)[-1] in kinds]
+    if "marker" not in kinds:
+        spec["segments"] = [s for s in spec["segments"] if not s["name"].endswith("_cluster")]
+    spec.pop("estimation", None)
+    return load_model(spec)
+
+
+def _params(model):
+    o = EstimationOptions()
+    return build_params(model.body, model.sensors, o.calibration, o.offset_drift, o.sensor_drift)
+
+
+def _in_span(G: np.ndarray, v: np.ndarray) -> float:
+    """The fraction of ``v``'s norm inside span(G) (G orthonormal)."""
+    return float(np.linalg.norm(G.T @ v) / np.linalg.norm(v))
+
+
+def test_inertial_sensors_never_fix_the_root_position_in_one_frame():
+    imu = ring_chain(("acc", "gyr"))
+    markers = ring_chain(("marker",))
+    assert coordinate_rank(imu.body, imu.sensors, _params(imu)) == imu.body.ncoords - 3
+    assert coordinate_rank(markers.body, markers.sensors, _params(markers)) == markers.body.ncoords
+
+
+def test_the_calibration_starts_with_inertial_sensors_only():
+    # Before the start-up test counted only the directions the sensors can fix, an IMU-only trial never
+    # started: "no frame's readings determined every coordinate: the parameters were never estimated".
+    model = ring_chain(("acc", "gyr"))
+    sim = simulate(model, SimOptions(duration=2.0, rate=40.0, seed=3, motion="random"))
+    res = estimate(model, sim.recording)
+    assert 0 <= res.summary["started_frame"] < 10
+    assert not any("never estimated" in w for w in res.summary["warnings"])
+    assert any("fix only 11 of the 14 coordinate directions" in w for w in res.summary["warnings"])
+    # the IMU alignment is learnt: a gyroscope's rotation about the hinge axis leaves the 0.2 rad prior
+    assert res.std("imu4_gyr.rotation.x")[-1] < 0.2 * 0.2
+
+
+def test_windows_release_what_inertial_sensors_determine_through_time():
+    model = ring_chain(("acc", "gyr"))
+    params = _params(model)
+    N, G, _ = unobservable_basis(model.body, model.sensors, params)
+    N2, G2 = release_by_dynamics(model.body, model.sensors, params, N, G)
+    names = list(params.names)
+
+    def unit(*terms):
+        v = np.zeros(len(names))
+        for name, c in terms:
+            v[names.index(name)] = c
+        return v
+
+    # one frame's rates absorb a gyroscope bias; the orientation that the accelerometers see fixes it in time
+    bias = unit(("imu1_gyr.bias.x", 1.0))
+    assert _in_span(G, bias) > 0.999
+    assert _in_span(G2, bias) < 0.1
+    # an exact gauge stays held: moving the last joint along its hinge axis (z) and IMU 5 back by as much
+    # leaves every point of segment 5 where it was (both in prior-whitened units: stds 2 cm and 2 cm)
+    gauge = unit(("seg5.offset.z", 1.0), ("imu5_acc.position.z", -1.0))
+    assert _in_span(G, gauge) > 0.999
+    assert _in_span(G2, gauge) > 0.999
+    assert G2.shape[1] < G.shape[1] // 2
+    # the bases stay orthonormal and complementary
+    B = np.concatenate([N2, G2], 1)
+    np.testing.assert_allclose(B.T @ B, np.eye(len(names)), atol=1e-9)
+
+
+def test_windows_change_nothing_without_rate_sensors():
+    model = ring_chain(("marker",))
+    params = _params(model)
+    N, G, _ = unobservable_basis(model.body, model.sensors, params)
+    N2, G2 = release_by_dynamics(model.body, model.sensors, params, N, G)
+    assert N2 is N and G2 is G
+
+
+def test_observability_option():
+    model = ring_chain(("acc", "gyr"))
+    frame = build_layout(model.body, model.sensors, EstimationOptions())
+    window = build_layout(model.body, model.sensors, EstimationOptions(observability="window"))
+    assert window.G.shape[1] < frame.G.shape[1]
+    assert parse_options({"observability": "window"}).observability == "window"
+    with pytest.raises(SpecError, match="observability: must be frame or window"):
+        parse_options({"observability": "windows"}, "cfg.toml")
+
+
+def test_imu_only_error_bars_are_honest_or_conservative():
+    """IMU-only, simulated white-jerk movement of the chain with miscalibrated IMUs (drawn from the priors),
+    10 s at 40 Hz, the filter with the default observability. Over the second half, error / std measured
+    (seed 1, 2026-12-14): joints 0.19-1.72 (the play's rz the largest), base 0.17-0.71, parameters RMS 1.52
+    (max 6.7). With ``observability = "window"``: joints 0.28-2.8, base position up to 3.6, parameters RMS 2.36
+    (max 8.9): overconfident, which is why it is not the default."""
+    model = ring_chain(("acc", "gyr"))
+    sim = simulate(model, SimOptions(duration=10.0, rate=40.0, seed=1, motion="random"))
+    res = estimate(model, sim.recording)
+    late = sim.time >= sim.time[-1] / 2
+
+    def ratio(name):
+        e = res.value(name) - sim.truth[:, sim.truth_columns.index(name)]
+        return float(np.sqrt(np.mean((e / res.std(name))[late] ** 2)))
+
+    joints = ["seg2.rx", "seg2.ry", "seg2.rz", "seg3_play.ry", "seg3_play.rz", "seg3.angle", "seg4.angle",
+              "seg5.angle"]
+    r = {j: ratio(j) for j in joints}
+    assert max(r.values()) < 2.0, r
+    params = [n for n in res.names if ".offset." in n or n.startswith("imu")]
+    rp = np.array([ratio(n) for n in params])
+    assert np.sqrt(np.mean(rp**2)) < 2.0, dict(zip(params, rp.round(2)))
