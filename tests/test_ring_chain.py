@@ -1,0 +1,46 @@
+"""The real ring_chain recording (../shared/data/ring_chain): joint angles from IMUs, markers or both, against the
+optical segment orientations, through bench/accuracy_ring_chain.py (the model docs/models/ring_chain.toml, the
+readings through a mapping file, IMUs at 40 Hz and markers at 30 Hz on one timeline).
+
+The first 20 s of the trial, the filter; the statistics leave out the first 5 s. Measured on 2026-12-14 (see
+docs/imu.md for the whole trial) and asserted with a margin.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "ring_chain" / "trial1"
+if not (DATA / "omc.csv").exists():
+    pytest.skip(f"shared data not available: {DATA}", allow_module_level=True)
+sys.path.insert(0, str(ROOT / "bench"))
+import accuracy_ring_chain as ring  # noqa: E402  (bench/, after the skip)
+
+
+def _rows(sensors: str, **overrides):
+    rows, facts = ring.run("rigid", sensors, "filter", 0.0, 20.0, 5.0, 0.015, overrides)
+    return {seg: (rmse, ratio, std) for seg, rmse, ratio, std, _ in rows}, facts
+
+
+def test_imus_and_markers():
+    # measured: hinges 0.60-0.79 deg, the spherical joint 2.11 deg; error / std 0.54-2.09
+    rows, facts = _rows("imu-markers")
+    assert facts["frames"] > 1300  # 40 Hz and 30 Hz readings on one timeline: most instants are one stream's
+    for seg in ("seg3", "seg4", "seg5"):
+        assert rows[seg][0] < 1.2, rows
+    assert rows["seg2"][0] < 3.0, rows
+    for seg, (_, ratio, _) in rows.items():
+        assert 0.3 < ratio < 3.0, (seg, rows)
+
+
+def test_imus_alone():
+    # measured: hinges 1.35-1.59 deg; the spherical joint 13.4 deg with a std of 34 deg: its heading about the
+    # vertical is seen only through the accelerometers' lever arms, and its error bar says so
+    rows, _ = _rows("imu")
+    for seg in ("seg3", "seg4", "seg5"):
+        assert rows[seg][0] < 2.5, rows
+    assert rows["seg2"][2] > rows["seg2"][0]
