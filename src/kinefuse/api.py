@@ -22,7 +22,7 @@ from .io.results import write_netcdf, write_states_csv, write_summary
 from .model.spec import SpecError, read_toml
 from .sensors.registry import Model
 from .sensors.registry import load_model as _load_model
-from .sensors.registry import with_prior_stds
+from .sensors.registry import with_prior_stds, with_sensors
 
 Method = Literal["filter", "smoother"]
 
@@ -142,8 +142,9 @@ class Result:
 
     def write(self, out: str | Path) -> list[Path]:
         """Write ``states.csv``, ``results.nc`` and ``summary.json`` into ``out``; for a model read from an
-        ``.osim`` file also ``<trial>_ik.mot`` and, when anything was calibrated, ``<model>_kinefuse.osim`` (the
-        model with the estimated segment offsets and marker placements of the last frame)."""
+        ``.osim`` file also ``<trial>_ik.mot`` and, when segment offsets or marker placements were calibrated,
+        ``<model>_kinefuse.osim`` (the model with those of the last frame; the other sensors' parameters, such as
+        an IMU's rotation, are in ``states.csv`` and ``summary.json`` only)."""
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         write_states_csv(out / "states.csv", self.time, self.names, self.output.mean, self.output.std)
@@ -152,7 +153,9 @@ class Result:
         written = [out / "states.csv", out / "results.nc", out / "summary.json"]
         if str(self.model.source).lower().endswith(".osim"):
             written.append(self.write_mot(out / f"{self.trial}_ik.mot"))
-            if len(self.output.layout.params.names):  # something was calibrated: the model as estimated
+            markers = {s.name for s in self.model.sensors if s.kind == "marker"}
+            if any(".offset." in n or (n.split(".")[0] in markers and ".position." in n)
+                   for n in self.output.layout.params.names):  # what the .osim holds was calibrated
                 from .io.osim_write import write_estimated_osim
 
                 written.append(write_estimated_osim(self, out / f"{Path(self.model.source).stem}_kinefuse.osim"))
@@ -198,10 +201,42 @@ class Result:
             if names else np.zeros((len(self.time), 0))
         return names, err
 
+    def orientation_errors(self, recording: Recording | str | Path, sensors: Sequence[str] | None = None,
+                           lab_axes: Sequence[str] | None = None) -> tuple[tuple[str, ...], np.ndarray]:
+        """The angle (rad) between each orientation sensor's reading in ``recording`` and the model's, with this
+        result's coordinates and sensor parameters (rotation, heading), per frame: ``(names, (T, S))``, NaN where
+        the file has no reading (OpenSense's orientation errors are these angles). ``sensors``: those to compare
+        (default: every orientation sensor the recording has); ``lab_axes`` as for :func:`estimate`; the
+        recording must have this result's times."""
+        from .model.kinematics import forward
+        from .model.rotations import quat_conj, quat_mul, rotvec_from_quat
+
+        rec = recording if isinstance(recording, Recording) else read_recordings([recording], lab_axes)
+        if len(rec.time) != len(self.time) or not np.allclose(rec.time, self.time, atol=1e-9):
+            raise SpecError(f"{rec.source}: its times are not this result's ({len(rec.time)} frames against "
+                            f"{len(self.time)})")
+        have = set(rec.columns)
+        chosen = [s for s in self.model.sensors if s.kind == "orientation" and f"{s.name}.qw" in have
+                  and (sensors is None or s.name in sensors)]
+        q = np.stack([self.value(c) for c in self.model.body.coord_names], 1)
+        kin = forward(self.model.body, q, offsets=self.offsets())
+        errors = []
+        for s in chosen:
+            params = np.broadcast_to(s.mean, (len(self.time), len(s.mean))).copy()
+            for k, pn in enumerate(s.qualified_param_names()):
+                if pn in self.names:
+                    params[:, k] = self.value(pn)
+            pred = s.predict(self.model.body, kin, params)
+            z = rec.select(s.name, ("qw", "qx", "qy", "qz"))
+            z = z / np.linalg.norm(z, axis=1, keepdims=True)
+            errors.append(np.linalg.norm(rotvec_from_quat(quat_mul(quat_conj(pred), z)), axis=1))
+        names = tuple(s.name for s in chosen)
+        return names, (np.stack(errors, 1) if errors else np.zeros((len(self.time), 0)))
+
     def write_mot(self, path: str | Path) -> Path:
         """The coordinates as OpenSim writes IK results: every coordinate of the ``.osim`` model, under its
         OpenSim name, rotations in degrees, translations in metres; locked coordinates at their default,
-        coupled ones from their coupler."""
+        coupled ones from their coupler, unconverted (as OpenSim writes them)."""
         from .io.osim import coordinate_values, read_osim
         from .io.sto import write_mot
 
@@ -214,34 +249,51 @@ class Result:
         for c in osim.coordinates:
             v = np.broadcast_to(values[c.name], self.time.shape).astype(float)
             cols.append(c.name)
-            data.append(v if c.motion_type == "translational" else np.degrees(v))
+            # OpenSim converts rotational coordinates only: a coupled one (the Rajagopal knee's _beta) stays
+            # as its coupler gives it (walking_IK_osim46.mot, markers_walk_ik_osim46.mot)
+            data.append(np.degrees(v) if c.motion_type == "rotational" else v)
         path = Path(path)
         write_mot(path, self.time, cols, np.stack(data, 1), name="Coordinates", in_degrees=True)
         return path
 
 
-def load_model(source: str | Path | dict, marker_set: str | Path | None = None) -> Model:
+def load_model(source: str | Path | dict, marker_set: str | Path | None = None, *,
+               sensors: Sequence[dict] | None = None, locked: Sequence[str] | None = None,
+               where: str = "config") -> Model:
     """A model from a TOML file, a built-in name (``arm7``, ``fullbody``), a dict shaped like the TOML, or an
     OpenSim ``.osim`` file (read without OpenSim and converted with default priors: marker placements and
     segment sizes 2 cm, :func:`kinefuse.io.osim_model.model_from_osim`).
 
     ``marker_set``: an OpenSim marker set file whose markers are added to an ``.osim`` model first (a generic
     model such as ``gait2354_simbody.osim`` has none; its scale setup's ``gait2354_Scale_MarkerSet.xml`` has
-    them), replacing markers of the same name (:func:`kinefuse.io.osim.read_marker_set`)."""
-    if isinstance(source, (str, Path)) and str(source).lower().endswith(".osim"):
+    them), replacing markers of the same name (:func:`kinefuse.io.osim.read_marker_set`).
+
+    ``sensors``: sensor tables (FORMATS.md ``[[sensors]]``, a ``--config`` file's) added to the model: the way
+    to put IMUs on an ``.osim`` model, whose bodies they sit on are then kept (:func:`with_sensors`).
+    ``locked``: OpenSim coordinates of an ``.osim`` model to hold at their default value, as if locked in the
+    file (a config's ``[model] locked``). Their errors are one line naming ``where`` (the config file)."""
+    is_osim = isinstance(source, (str, Path)) and str(source).lower().endswith(".osim")
+    label = source if isinstance(source, (str, Path)) else "<dict>"
+    if is_osim:
         from .io.osim import read_marker_set, read_osim
-        from .io.osim_model import model_from_osim
+        from .io.osim_model import lock_coordinates, model_from_osim
 
         osim = read_osim(source)
-        if marker_set is None:
-            return model_from_osim(osim)
-        model = model_from_osim(read_marker_set(marker_set, osim))
-        return replace(model, marker_set=str(marker_set))  # the .osim writer adds its markers
+        if locked:
+            osim = lock_coordinates(osim, locked, f"{where}: model.locked")
+        if marker_set is not None:
+            osim = read_marker_set(marker_set, osim)
+        model = model_from_osim(osim, sensors=list(sensors or ()), where=str(where))
+        # (with a marker set, the .osim writer adds its markers)
+        return model if marker_set is None else replace(model, marker_set=str(marker_set))
     if marker_set is not None:
         raise SpecError(f"--marker-set: {marker_set} adds OpenSim markers to an OpenSim .osim model; "
-                        f"the model {source if isinstance(source, (str, Path)) else '<dict>'} is not one "
-                        "(give its markers as sensors in the spec)")
-    return _load_model(source)
+                        f"the model {label} is not one (give its markers as sensors in the spec)")
+    if locked:
+        raise SpecError(f"{where}: model.locked: locks coordinates of an OpenSim .osim model; the model {label} "
+                        "is not one (set the coordinate's prior in the spec instead)")
+    model = _load_model(source)
+    return with_sensors(model, list(sensors), str(where)) if sensors else model
 
 
 def load_options(model: Model, config: str | Path | None = None, calibration: str | None = None,
@@ -265,9 +317,13 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     """Estimate the movement (and calibration) in ``recordings`` with ``model``.
 
     ``model``: a :class:`Model`, a TOML path, a built-in name or an OpenSim ``.osim`` file; ``recordings``:
-    Recording objects or paths (CSV, TRC, C3D, OpenSense ``.sto``, ``*.map.toml``), fused on one timeline. ``lab_axes`` turns marker files' lab axes into the model's (e.g.
-    ``("x", "z", "-y")`` for a Z-up lab and a Y-up model; default: a ``[recording] lab_axes`` entry of the
-    ``config`` file, else the file's axes as they are). ``ik_setup``: an OpenSim IK setup XML whose marker
+    Recording objects or paths (CSV, TRC, C3D, OpenSense ``.sto``, ``*.map.toml``), fused on one timeline.
+    ``lab_axes`` turns marker files' lab axes, and OpenSense orientation files' earth frame, into the model's
+    (e.g. ``("x", "z", "-y")`` for a Z-up lab or IMU earth frame and a Y-up model; default: a ``[recording]
+    lab_axes`` entry of the ``config`` file, else the file's axes as they are). The ``config`` file may also add
+    sensors to the model (``[[sensors]]`` tables as in a model spec: e.g. IMUs on an ``.osim`` model), lock
+    OpenSim coordinates (``[model] locked = [names]``: held at their default) and set priors (``[priors]``:
+    ``position_std``, ``offset_std``, ``initial_std``, name pattern -> std). ``ik_setup``: an OpenSim IK setup XML whose marker
     weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`); as
     OpenSim's IK, it then has no outlier gate unless the model's or the config's ``[estimation]`` sets
     ``outlier_probability`` (an ``options`` object given here is used as it is).
@@ -276,16 +332,23 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     marker set file added to an ``.osim`` model (see :func:`load_model`).
     Raises :class:`SpecError` for bad input.
     """
+    sensors, locked = _model_tables(config) if config is not None else ([], None)
     if not isinstance(model, Model):
-        model = load_model(model, marker_set)
-    elif marker_set is not None:
-        raise SpecError("marker_set: give the .osim path with it, not a loaded Model "
-                        "(kinefuse.load_model(path, marker_set) does both)")
+        model = load_model(model, marker_set, sensors=sensors, locked=locked, where=str(config))
+    else:
+        if marker_set is not None:
+            raise SpecError("marker_set: give the .osim path with it, not a loaded Model "
+                            "(kinefuse.load_model(path, marker_set) does both)")
+        if locked:
+            raise SpecError(f"{config}: model.locked: give the .osim path with this config, not a loaded Model "
+                            "(kinefuse.load_model(path, locked=...) does both)")
+        if sensors:
+            model = with_sensors(model, sensors, str(config))
     if config is not None:
         priors = _priors_table(config)
         if priors:
             model = with_prior_stds(model, priors.get("position_std"), priors.get("offset_std"),
-                                    f"{config}: priors")
+                                    f"{config}: priors", priors.get("initial_std"))
     if method not in ("filter", "smoother"):
         raise SpecError(f"--method: must be filter or smoother, got {method!r}")
     if options is None:
@@ -343,9 +406,9 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
 
 
 def _estimation_table(config: str | Path) -> dict:
-    """The ``[estimation]`` table of a config file (or its top-level keys, less ``[recording]``), checked."""
+    """The ``[estimation]`` table of a config file (or its top-level keys, less the other tables), checked."""
     data = read_toml(config, "config file")
-    table = data.get("estimation", {k: v for k, v in data.items() if k not in ("recording", "priors")})
+    table = data.get("estimation", {k: v for k, v in data.items() if k not in _CONFIG_TABLES})
     if not isinstance(table, dict):
         raise SpecError(f"{config}: estimation: must be a table")
     return table
@@ -362,18 +425,43 @@ def _marker_rms(out: FilterOutput, model: Model) -> float | None:
     return float(np.sqrt(sum(out.residual_sq[m] for m in markers) / n)) if n else None
 
 
+_CONFIG_TABLES = ("recording", "priors", "model", "sensors")  # a config file's tables besides [estimation]
+
+
+def _model_tables(config: str | Path) -> tuple[list[dict], list[str] | None]:
+    """A config file's ``[[sensors]]`` (sensor tables added to the model) and ``[model] locked`` (OpenSim
+    coordinates held at their default), checked."""
+    data = read_toml(config, "config file")
+    table = data.get("model", {})
+    if not isinstance(table, dict):
+        raise SpecError(f"{config}: model: must be a table")
+    unknown = sorted(set(table) - {"locked"})
+    if unknown:
+        raise SpecError(f"{config}: model: unknown key(s) {', '.join(unknown)} (known: locked)")
+    sensors = data.get("sensors", [])
+    if not isinstance(sensors, list) or not all(isinstance(t, dict) for t in sensors):
+        raise SpecError(f"{config}: sensors: must be an array of [[sensors]] tables")
+    locked = table.get("locked")
+    if locked is not None and (not isinstance(locked, list) or not all(isinstance(c, str) for c in locked)):
+        raise SpecError(f"{config}: model.locked: must be a list of OpenSim coordinate names, got {locked!r}")
+    return sensors, locked
+
+
 def _priors_table(config: str | Path) -> dict:
-    """The ``[priors]`` table of a config file (``position_std``, ``offset_std``: name pattern -> std), checked."""
+    """The ``[priors]`` table of a config file (``position_std``, ``offset_std``, ``initial_std``: name pattern
+    -> std), checked."""
     data = read_toml(config, "config file")
     table = data.get("priors", {})
     if not isinstance(table, dict):
         raise SpecError(f"{config}: priors: must be a table")
-    unknown = sorted(set(table) - {"position_std", "offset_std"})
+    known = ("position_std", "offset_std", "initial_std")
+    unknown = sorted(set(table) - set(known))
     if unknown:
-        raise SpecError(f"{config}: priors: unknown key(s) {', '.join(unknown)} (known: position_std, offset_std)")
+        raise SpecError(f"{config}: priors: unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
     for key, sub in table.items():
         if not isinstance(sub, dict):
-            raise SpecError(f"{config}: priors.{key}: must be a table of name pattern = std (m)")
+            unit = "rad or m" if key == "initial_std" else "m"
+            raise SpecError(f"{config}: priors.{key}: must be a table of name pattern = std ({unit})")
     return table
 
 

@@ -21,8 +21,12 @@ from .trc import read_trc
 
 
 def read_recording(path: str | Path, lab_axes: Sequence[str] | None = None) -> Recording:
-    """Read one recording by its suffix: ``.csv`` (or none), ``.trc``, ``.c3d``. ``lab_axes`` turns a marker
-    file's lab axes into the model's (:func:`.markers.lab_rotation`); CSV recordings are in the model frame."""
+    """Read one recording by its suffix: ``.csv`` (or none), ``.trc``, ``.c3d``, ``.sto`` (OpenSense
+    orientations), ``*.map.toml``. ``lab_axes`` turns a marker file's lab axes into the model's
+    (:func:`.markers.lab_rotation`), and an OpenSense orientation file's earth frame likewise (each reading
+    ``q`` becomes ``q_lab ⊗ q``, ``q_lab`` the rotation of ``lab_axes``: ``["x", "z", "-y"]`` is OpenSense's
+    ``sensor_to_opensim_rotations = -pi/2 0 0``, a Z-up IMU earth frame into OpenSim's Y-up ground); CSV
+    recordings and mapped sources are in the model frame."""
     p = Path(path)
     suffix = p.suffix.lower()
     if p.name.lower().endswith(".map.toml"):
@@ -32,7 +36,7 @@ def read_recording(path: str | Path, lab_axes: Sequence[str] | None = None) -> R
     if suffix in ("", ".csv", ".txt"):
         return read_csv(p)
     if suffix == ".sto":
-        return _orientation_sto(p)
+        return _orientation_sto(p, lab_axes)
     if suffix == ".trc":
         return read_trc(p, lab_axes)[0]
     if suffix == ".c3d":
@@ -43,19 +47,25 @@ def read_recording(path: str | Path, lab_axes: Sequence[str] | None = None) -> R
                     ".sto and *.map.toml mapping files)")
 
 
-def _orientation_sto(path: Path) -> Recording:
+def _orientation_sto(path: Path, lab_axes: Sequence[str] | None = None) -> Recording:
     """An OpenSense orientation file (``DataType=Quaternion``): each column an IMU whose label is the sensor
-    name (``label_to_name``), read as ``<imu>.qw, .qx, .qy, .qz``. Other ``.sto`` files need a mapping file."""
-    from .markers import label_to_name
+    name (``label_to_name``), read as ``<imu>.qw, .qx, .qy, .qz``; turned into the model's axes by ``lab_axes``
+    (``q_lab ⊗ q``, see :func:`read_recording`). Other ``.sto`` files need a mapping file."""
+    from ..model.rotations import quat_from_matrix, quat_mul
+    from .markers import lab_rotation, label_to_name
     from .sto import read_sto
 
     sto = read_sto(path)
     if sto.values.ndim != 3 or sto.values.shape[2] != 4:
         raise SpecError(f"{path}: not an orientation file (DataType=Quaternion); read other .sto files through a "
                         "*.map.toml mapping")
+    values = np.array(sto.values, dtype=np.float64)
+    if lab_axes is not None:
+        q_lab = quat_from_matrix(lab_rotation(lab_axes))
+        values = quat_mul(np.broadcast_to(q_lab, values.shape), values)  # (NaN readings stay NaN)
     names = [label_to_name(c) for c in sto.columns]
     columns = [f"{n}.{c}" for n in names for c in ("qw", "qx", "qy", "qz")]
-    return Recording(sto.time, columns, sto.values.reshape(len(sto.time), -1), str(path))
+    return Recording(sto.time, columns, values.reshape(len(sto.time), -1), str(path))
 
 
 def read_recordings(paths: list[str | Path], lab_axes: Sequence[str] | None = None) -> Recording:

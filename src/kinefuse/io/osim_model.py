@@ -8,8 +8,9 @@ The mapping:
 
 * **Segments.** One segment per OpenSim body that has a marker on it or on a body below it, named as the body
   (bodies without markers anywhere below them are dropped: nothing observes them; the model's
-  ``[model] description`` lists them). A model without any marker keeps every body (its bodies are what there is
-  to estimate, e.g. for IMUs).
+  ``[model] description`` lists them). Sensors added with the model (``sensors``: e.g. the IMUs of a
+  ``--config`` file's ``[[sensors]]``) count as markers here. A model without any marker or added sensor keeps
+  every body (its bodies are what there is to estimate).
 * **Frames.** A segment's frame is its OpenSim joint's child-side frame M (``child_offset`` = X_BM, rotation
   ``R_BM`` and origin ``p_BM`` in the body B), so its origin is the joint centre as kinefuse's segments want. A
   point ``x_B`` of the body has segment coordinates ``R_BMᵀ (x_B − p_BM)``; markers are re-expressed so, and so
@@ -21,8 +22,9 @@ The mapping:
 * **Joints.** Every joint becomes ``joint = "custom"``, its drives the joint's transform axes (rotations in
   order, then translations; a Pin, Ball, Free, ... joint is already six transform axes in the reader's form).
   Zero constants are left out; other constants become drives without a coordinate. Coordinates keep their
-  OpenSim names (``<segment>.<coordinate>`` in kinefuse). A locked coordinate is held at its default value: the
-  axes it drives become constant drives and it is not a kinefuse coordinate. A coupled (dependent) coordinate
+  OpenSim names (``<segment>.<coordinate>`` in kinefuse). A locked coordinate (locked in the file, or named in
+  ``locked``: e.g. a ``--config`` file's ``[model] locked``) is held at its default value: the axes it drives
+  become constant drives and it is not a kinefuse coordinate. A coupled (dependent) coordinate
   ``q_dep = s f(q_ind)`` is replaced, in each axis it drives through ``g``, by its independent coordinate with
   the function ``Composite(g, Multiplier(s, f))``; this needs the independent coordinate to belong to the same
   joint (else :class:`SpecError` naming the coupler and both joints, unless the dependent joint's body is
@@ -43,26 +45,29 @@ The reader's one-line :class:`SpecError` (unsupported joints, functions, constra
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
+from dataclasses import replace
 
 import numpy as np
 
 from ..model import functions as fn
 from ..model import rotations as rot
 from ..model.spec import SpecError, parse_spec
-from ..sensors.registry import Model, build_model
+from ..sensors.registry import Model, build_model, with_sensors
 from .markers import label_to_name
 from .osim import OsimCoupler, OsimJoint, OsimModel
 
-__all__ = ["body_in_segment", "function_table", "kept_bodies", "model_from_osim", "osim_spec"]
+__all__ = ["body_in_segment", "function_table", "kept_bodies", "lock_coordinates", "model_from_osim",
+           "osim_spec"]
 
 _IDENTITY = fn.Linear(1.0, 0.0)
 
 
-def kept_bodies(osim: OsimModel) -> tuple[str, ...]:
-    """The bodies that become segments: those with a marker on them or below them (all, if no marker)."""
+def kept_bodies(osim: OsimModel, keep: Iterable[str] = ()) -> tuple[str, ...]:
+    """The bodies that become segments: those with a marker, or a body of ``keep``, on them or below them
+    (all, if there is neither)."""
     bodies = [b for b in osim.bodies if b != "ground"]
-    marked = {m.body for m in osim.markers if m.body != "ground"}
+    marked = {m.body for m in osim.markers if m.body != "ground"} | (set(keep) - {"ground"})
     if not marked:
         return tuple(bodies)
     parent = {j.child: j.parent for j in osim.joints}
@@ -134,17 +139,34 @@ class _Coordinates:
         return name, _IDENTITY, None
 
 
+def lock_coordinates(osim: OsimModel, names: Sequence[str], where: str = "locked") -> OsimModel:
+    """``osim`` with the coordinates ``names`` locked (held at their default value, as OpenSim's ``<locked>``):
+    e.g. the pelvis translations of a model observed by orientation sensors only, which nothing determines.
+    An unknown name is a one-line :class:`SpecError` naming ``where``."""
+    if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+        raise SpecError(f"{where}: must be a list of coordinate names, got {names!r}")
+    known = set(osim.coordinate_names)
+    for n in names:
+        if n not in known:
+            raise SpecError(f"{where}: {n!r} is not a coordinate of {osim.source} (coordinates: "
+                            f"{', '.join(osim.coordinate_names)})")
+    lock = set(names)
+    return replace(osim, coordinates=tuple(replace(c, locked=True) if c.name in lock else c
+                                           for c in osim.coordinates))
+
+
 def _fmt(v: Iterable[float]) -> list[float]:
     return [float(x) for x in v]
 
 
 def osim_spec(osim: OsimModel, *, marker_std: float = 0.02, offset_std: float = 0.02, marker_noise: float = 0.01,
-              initial_std: float | tuple[float, float] | None = None) -> dict:
+              initial_std: float | tuple[float, float] | None = None, keep: Iterable[str] = ()) -> dict:
     """The kinefuse model spec dict of ``osim`` (see the module docstring for the mapping).
 
     ``initial_std``: the prior std of every coordinate at the first frame (one number), or ``(rotational,
-    translational)``; default ``(0.5, 0.1)`` (rad, m). Raises :class:`SpecError` (one line, naming the file) for a
-    coupler this mapping cannot express.
+    translational)``; default ``(0.5, 0.1)`` (rad, m). ``keep``: bodies kept as if they had a marker (those that
+    sensors added later sit on). Raises :class:`SpecError` (one line, naming the file) for a coupler this
+    mapping cannot express.
     """
     if initial_std is None:
         std_rot, std_tr = 0.5, 0.1
@@ -152,15 +174,15 @@ def osim_spec(osim: OsimModel, *, marker_std: float = 0.02, offset_std: float = 
         std_rot = std_tr = float(initial_std)
     else:
         std_rot, std_tr = (float(v) for v in initial_std)
-    keep = kept_bodies(osim)
-    kept = set(keep)
+    keep = tuple(keep)
+    kept = set(kept_bodies(osim, keep))
     joint_of = _joint_of(osim)
     coords = _Coordinates(osim)
     notes: list[str] = []
     dropped = [b for b in osim.bodies if b != "ground" and b not in kept]
     if dropped:
-        notes.append(f"bodies without markers dropped: {', '.join(dropped)}")
-    if not osim.markers:
+        notes.append(f"bodies without markers{' or sensors' if keep else ''} dropped: {', '.join(dropped)}")
+    if not osim.markers and not keep:
         notes.append("no markers: every body kept")
     segments = []
     for j in osim.joints:  # parents first
@@ -254,12 +276,27 @@ def _segment(osim: OsimModel, j: OsimJoint, coords: _Coordinates, joint_of: dict
 
 
 def model_from_osim(osim: OsimModel, *, marker_std: float = 0.02, offset_std: float = 0.02,
-                    marker_noise: float = 0.01, initial_std: float | tuple[float, float] | None = None) -> Model:
+                    marker_noise: float = 0.01, initial_std: float | tuple[float, float] | None = None,
+                    sensors: Sequence[dict] = (), where: str = "sensors") -> Model:
     """The kinefuse :class:`Model` of an OpenSim model: :func:`osim_spec` built as a spec dict would be.
 
-    What the mapping dropped (bodies without markers, markers on ground) is listed in
-    ``model.raw["model"]["description"]``.
+    ``sensors``: sensor tables (FORMATS.md ``[[sensors]]``, e.g. the IMUs of a ``--config`` file) added after the
+    model's markers; the bodies they sit on are kept (and those above them). Their errors are one line naming
+    ``where`` (the config file) and the field. What the mapping dropped (bodies without markers or sensors,
+    markers on ground) is listed in ``model.raw["model"]["description"]``.
     """
+    sensors = list(sensors)
+    keep = []
+    bodies = [b for b in osim.bodies if b != "ground"]
+    for i, t in enumerate(sensors):
+        seg = t.get("segment") if isinstance(t, dict) else None
+        if isinstance(seg, str) and seg not in bodies:
+            label = f"sensors[{i}]" + (f" ({t['name']!r})" if isinstance(t.get("name"), str) else "")
+            raise SpecError(f"{where}: {label}: segment: {seg!r} is not a body of {osim.source} (bodies: "
+                            f"{', '.join(bodies)})")
+        if isinstance(seg, str):
+            keep.append(seg)
     spec = osim_spec(osim, marker_std=marker_std, offset_std=offset_std, marker_noise=marker_noise,
-                     initial_std=initial_std)
-    return build_model(parse_spec(spec, source=osim.source))
+                     initial_std=initial_std, keep=keep)
+    model = build_model(parse_spec(spec, source=osim.source))
+    return with_sensors(model, sensors, where) if sensors else model

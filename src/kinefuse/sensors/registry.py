@@ -91,15 +91,53 @@ def load_model(source: str | Path | dict) -> Model:
 
 
 
+def with_sensors(model: Model, tables: list[dict], where: str = "sensors") -> Model:
+    """``model`` with the sensors of ``tables`` (FORMATS.md ``[[sensors]]`` tables, e.g. a ``--config`` file's)
+    appended to its own: the way to put IMUs on an imported ``.osim`` model. Each table is checked as a model
+    spec's would be; an error is one line naming ``where`` (the file), ``sensors[i]`` and the field."""
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise SpecError(f"{where}: sensors: must be a list of [[sensors]] tables")
+    added = build_sensors(model.body, tuple(tables), str(where))
+    have = {s.name for s in model.sensors}
+    for i, s in enumerate(added):
+        if s.name in have:
+            raise SpecError(f"{where}: sensors[{i}] ({s.name!r}): name: the model {model.source} already has a "
+                            f"sensor named {s.name!r}")
+    raw = copy.deepcopy(model.raw)
+    raw["sensors"] = list(raw.get("sensors", [])) + copy.deepcopy(tables)
+    return replace(model, sensors=model.sensors + added, raw=raw)
+
+
 def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
-                    offset_std: dict[str, float] | None = None, where: str = "priors") -> Model:
+                    offset_std: dict[str, float] | None = None, where: str = "priors",
+                    initial_std: dict[str, float] | None = None) -> Model:
     """``model`` rebuilt with new prior stds: ``position_std`` maps sensor-name patterns (``fnmatch``, e.g.
     ``"*ASIS"``, ``"*"``) to the placement std (m) of the sensors they match, ``offset_std`` segment-name
-    patterns to the offset std (m). Later patterns win over earlier ones. A pattern that matches nothing, or
-    a sensor without a placement, is a one-line :class:`SpecError` (``where`` names the table)."""
+    patterns to the offset std (m), ``initial_std`` coordinate-name patterns (the names of ``states.csv``,
+    ``<segment>.<coord>``, e.g. ``"pelvis.*"``, ``"*.knee_angle_r"``) to the prior std of those coordinates at the
+    first frame (rad, or m for translations). Later patterns win over earlier ones. A pattern that matches
+    nothing, or a sensor without a placement, is a one-line :class:`SpecError` (``where`` names the table)."""
     raw = copy.deepcopy(model.raw)
     if not raw.get("segments"):
         raise SpecError(f"{where}: needs a model built from a spec (TOML or .osim)")
+    body = model.body
+    initial: dict[str, list[float]] = {}  # segment -> the initial stds of its coordinates
+    for pattern, std in (initial_std or {}).items():
+        hits = [c for c in body.coord_names if fnmatch.fnmatchcase(c, str(pattern))]
+        if not hits:
+            raise SpecError(f"{where}.initial_std: {pattern!r} matches no coordinate of {model.source} "
+                            f"(coordinates are named <segment>.<coord>, e.g. {', '.join(body.coord_names[:3])})")
+        if isinstance(std, bool) or not isinstance(std, (int, float)) or not math.isfinite(std) or std < 0:
+            raise SpecError(f"{where}.initial_std: {pattern!r}: the std must be a number >= 0 (rad or m), "
+                            f"got {std!r}")
+        for k, seg in enumerate(body.segments):
+            sl = body.coord_slice(k)
+            for j, c in enumerate(body.coord_names[sl]):
+                if c in hits:
+                    initial.setdefault(seg.name, [float(v) for v in seg.initial_std])[j] = float(std)
+    for t in raw["segments"]:
+        if t.get("name") in initial:
+            t["initial_std"] = initial[t["name"]]
     for key, patterns, items in (("position_std", position_std, raw.get("sensors", [])),
                                  ("offset_std", offset_std, raw["segments"])):
         for pattern, std in (patterns or {}).items():
@@ -119,4 +157,4 @@ def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
 
 
 __all__ = ["Model", "SENSOR_TYPES", "SpecError", "build_model", "load_model", "register_sensor_type",
-           "with_prior_stds"]
+           "with_prior_stds", "with_sensors"]
