@@ -38,12 +38,18 @@ _ROUNDOFF_ERROR = 2e-13  # OpenSim SimmMacros.h: EQUAL_WITHIN_ERROR tolerance
 
 
 class Function:
-    """A function of one variable: ``f(x, order)``, ``order`` 0..3."""
+    """A function of one variable: ``f(x, order)``, ``order`` 0..3; :meth:`derivatives`: the four at once."""
 
     kind = ""
 
     def __call__(self, x, order: int = 0) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def derivatives(self, x) -> tuple:
+        """``(f(x, 0), f(x, 1), f(x, 2), f(x, 3))`` with the same values. The kinds below compute them in one
+        pass (one knot search), and for one value (``x`` a scalar: the per-frame filter) in plain floats, the
+        same operations in the same order; the forward kinematics calls this."""
+        return tuple(self(x, o) for o in range(4))
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,11 @@ class Constant(Function):
     def __call__(self, x, order: int = 0):
         x = np.asarray(x, dtype=float)
         return np.full(x.shape, self.value if order == 0 else 0.0)
+
+    def derivatives(self, x) -> tuple:
+        if np.ndim(x) == 0:
+            return float(self.value), 0.0, 0.0, 0.0
+        return super().derivatives(x)
 
 
 @dataclass(frozen=True)
@@ -68,17 +79,39 @@ class Linear(Function):
             return self.slope * x + self.intercept
         return np.full(x.shape, self.slope if order == 1 else 0.0)
 
+    def derivatives(self, x) -> tuple:
+        if np.ndim(x) == 0:
+            return self.slope * float(x) + self.intercept, float(self.slope), 0.0, 0.0
+        return super().derivatives(x)
+
 
 @dataclass(frozen=True)
 class Polynomial(Function):
     coefficients: tuple[float, ...]  # highest power first
     kind = "polynomial"
 
+    def __post_init__(self) -> None:
+        c = np.asarray(self.coefficients, dtype=float)
+        object.__setattr__(self, "_horner", tuple(
+            tuple((np.polyder(c, o) if o else c).tolist()) for o in range(4)))
+
     def __call__(self, x, order: int = 0):
         c = np.polyder(np.asarray(self.coefficients, dtype=float), order) if order else np.asarray(
             self.coefficients, dtype=float)
         x = np.asarray(x, dtype=float)
         return np.polyval(c, x) + np.zeros(x.shape) if c.size else np.zeros(x.shape)
+
+    def derivatives(self, x) -> tuple:
+        if np.ndim(x) != 0:
+            return super().derivatives(x)
+        v = float(x)
+        out = []
+        for c in self._horner:  # np.polyval's Horner scheme, step for step
+            y = 0.0
+            for pv in c:
+                y = y * v + pv
+            out.append(y + 0.0)
+        return tuple(out)
 
 
 def _knots(x, y, kind: str) -> tuple[np.ndarray, np.ndarray]:
@@ -143,6 +176,21 @@ def _ends(v: np.ndarray, x: np.ndarray, out: np.ndarray, at0, at1, out0, out1) -
     return np.where(v < x[0], out0, out)
 
 
+def _ends_one(v: float, x0: float, xn: float, out: float, at0: float, at1: float, out0: float, out1: float
+              ) -> float:
+    """:func:`_ends` for one value, in plain floats (same precedence: below, above, at the first knot, at the
+    last, inside)."""
+    if v < x0:
+        return out0
+    if v > xn:
+        return out1
+    if abs(v - x0) <= _ROUNDOFF_ERROR:
+        return at0
+    if abs(v - xn) <= _ROUNDOFF_ERROR:
+        return at1
+    return out
+
+
 @dataclass(frozen=True)
 class PiecewiseLinear(Function):
     """OpenSim's ``PiecewiseLinearFunction``: straight lines between the knots, and beyond the ends with the end
@@ -158,6 +206,7 @@ class PiecewiseLinear(Function):
         object.__setattr__(self, "_xs", xs)
         object.__setattr__(self, "_ys", ys)
         object.__setattr__(self, "_b", np.append(slopes, slopes[-1]))
+        object.__setattr__(self, "_lists", (xs.tolist(), ys.tolist(), self._b.tolist()))
 
     def __call__(self, x, order: int = 0):
         xs, ys, b = self._xs, self._ys, self._b
@@ -171,6 +220,19 @@ class PiecewiseLinear(Function):
             return _ends(v, xs, out, ys[0], ys[n - 1], ys[0] + (v - xs[0]) * b[0],
                          ys[n - 1] + (v - xs[n - 1]) * b[n - 1])
         return _ends(v, xs, b[k], b[0], b[n - 1], b[0], b[n - 1])
+
+    def derivatives(self, x) -> tuple:
+        if np.ndim(x) != 0:
+            return super().derivatives(x)
+        xs, ys, b = self._lists
+        v = float(x)
+        n = len(xs)
+        k = _interval_one(xs, v) if n >= 3 else 0
+        x0, xn = xs[0], xs[n - 1]
+        f0 = _ends_one(v, x0, xn, ys[k] + (v - xs[k]) * b[k], ys[0], ys[n - 1], ys[0] + (v - x0) * b[0],
+                       ys[n - 1] + (v - xn) * b[n - 1])
+        f1 = _ends_one(v, x0, xn, b[k], b[0], b[n - 1], b[0], b[n - 1])
+        return f0, f1, 0.0, 0.0
 
 
 def _fmm_coefficients(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -243,6 +305,7 @@ class Spline(Function):
         for name, value in (("_xs", xs), ("_ys", ys), ("_b", b), ("_c", c), ("_d", d)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
+        object.__setattr__(self, "_lists", tuple(a.tolist() for a in (xs, ys, b, c, d)))
 
     def __call__(self, x, order: int = 0):
         xs, ys, b, c, d = self._xs, self._ys, self._b, self._c, self._d
@@ -264,6 +327,23 @@ class Spline(Function):
             return _ends(v, xs, out, 2.0 * c[0], 2.0 * c[n - 1], 0.0, 0.0)
         return _ends(v, xs, 6.0 * d[k], 6.0 * d[0], 6.0 * d[n - 1], 0.0, 0.0)
 
+    def derivatives(self, x) -> tuple:
+        if np.ndim(x) != 0:
+            return super().derivatives(x)
+        xs, ys, b, c, d = self._lists
+        v = float(x)
+        n = len(xs)
+        k = _interval_one(xs, v) if n >= 3 else 0
+        x0, xn = xs[0], xs[n - 1]
+        dx = v - xs[k]
+        bk, ck, dk = b[k], c[k], d[k]
+        f0 = _ends_one(v, x0, xn, ys[k] + dx * (bk + dx * (ck + dx * dk)), ys[0], ys[n - 1],
+                       ys[0] + (v - x0) * b[0], ys[n - 1] + (v - xn) * b[n - 1])
+        f1 = _ends_one(v, x0, xn, bk + dx * (2.0 * ck + 3.0 * dx * dk), b[0], b[n - 1], b[0], b[n - 1])
+        f2 = _ends_one(v, x0, xn, 2.0 * ck + 6.0 * dx * dk, 2.0 * c[0], 2.0 * c[n - 1], 0.0, 0.0)
+        f3 = _ends_one(v, x0, xn, 6.0 * dk, 6.0 * d[0], 6.0 * d[n - 1], 0.0, 0.0)
+        return f0, f1, f2, f3
+
 
 @dataclass(frozen=True)
 class Multiplier(Function):
@@ -273,6 +353,11 @@ class Multiplier(Function):
 
     def __call__(self, x, order: int = 0):
         return self.scale * self.function(x, order)
+
+    def derivatives(self, x) -> tuple:
+        s = self.scale
+        f0, f1, f2, f3 = self.function.derivatives(x)
+        return s * f0, s * f1, s * f2, s * f3
 
 
 @dataclass(frozen=True)
@@ -298,3 +383,8 @@ class Composite(Function):
         if order == 3:
             return self.outer(h0, 3) * h1 ** 3 + 3.0 * g2 * h1 * h2 + g1 * self.inner(x, 3)
         raise ValueError(f"composite functions have derivatives to order 3, not {order}")
+
+    def derivatives(self, x) -> tuple:
+        h0, h1, h2, h3 = self.inner.derivatives(x)
+        g0, g1, g2, g3 = self.outer.derivatives(h0)
+        return g0, g1 * h1, g2 * h1 * h1 + g1 * h2, g3 * h1 ** 3 + 3.0 * g2 * h1 * h2 + g1 * h3

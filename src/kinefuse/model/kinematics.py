@@ -19,12 +19,17 @@ each with two time derivatives. These give every sensor Jacobian in closed form:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import rotations as rot
 from .body import Body
+from .jointplan import local_jets, mv, stack
+
+_I3 = np.eye(3)
+_I3.setflags(write=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,6 +54,11 @@ class Kinematics:
     udd: np.ndarray | None = None
 
 
+#: Evaluate the joints through their :class:`.jointplan.JointPlan` (vectorised across joints); ``False``: one
+#: joint at a time with :meth:`.joints.Joint.jet` (the reference the tests compare the plan with).
+USE_JOINT_PLAN = True
+
+
 def forward(
     body: Body,
     q: np.ndarray,
@@ -60,152 +70,171 @@ def forward(
     """Forward kinematics of ``body`` at coordinates ``q`` (``(..., n)``), rates ``qd`` and ``qdd``.
 
     ``offsets``: joint offsets ``(..., S, 3)`` (default: the body's prior means).
+
+    The joints are evaluated all at once (:func:`.jointplan.local_jets`). Only the rotations ``R_k`` are then
+    composed segment by segment; every other quantity is a sum over the chain of per-segment terms
+    (``p_k = p_l + d_k``, ``ω_k = ω_l + R_P S θ'``, ...) that are computed for all segments at once and summed
+    down the tree by one product with the 0/1 chain matrix (level by level where the input is not finite).
     """
     q = np.asarray(q, dtype=float)
-    batch = q.shape[:-1]
     qd = np.zeros_like(q) if qd is None else np.asarray(qd, dtype=float)
     qdd = np.zeros_like(q) if qdd is None else np.asarray(qdd, dtype=float)
     offsets = body.offsets if offsets is None else np.asarray(offsets, dtype=float)
-    if not batch and offsets.ndim == 2:
-        return _forward_one(body, q, qd, qdd, offsets, columns)
-    S, n = body.nsegments, body.ncoords
-    R = np.empty(batch + (S, 3, 3))
-    p, v, a, w, dw = (np.empty(batch + (S, 3)) for _ in range(5))
+    if qd.shape != q.shape or qdd.shape != q.shape:
+        q, qd, qdd = np.broadcast_arrays(q, qd, qdd)
+    # A NaN or an infinity in the input must reach only the segments it moves, as in the recursion; the plan's
+    # and the chain's 0/1 matrix products would spread it to every segment (0 * nan), so such input takes the
+    # joint-by-joint path and sums down the tree level by level.
+    finite = math.isfinite(float(np.sum(q) + np.sum(qd) + np.sum(qdd) + np.sum(offsets)))
+    st = _statics(body)
+    L = local_jets(body, q, qd, qdd, columns, general=not (USE_JOINT_PLAN and finite))
+    return _assemble(body, st, L, q, qd, qdd, offsets, columns, exact=not finite)
+
+
+def _assemble(body: Body, st: "_Statics", L, q, qd, qdd, offsets, columns: bool, exact: bool) -> Kinematics:
+    batch = q.shape[:-1]
+    # rotations, segment by segment: R_k = R_l F_k J_k, R_P = R_l F_k
+    I3 = _I3 if not batch else np.broadcast_to(_I3, batch + (3, 3))
+    Rs, RPs, Rls = [], [], []
+    frame_R, ident = body.frame_R, st.frame_identity
+    LJ = list(L.J) if not batch else [L.J[..., k, :, :] for k in range(len(st.parents))]
+    for k, l in enumerate(st.parents):
+        Rl = I3 if l < 0 else Rs[l]
+        RP = Rl if ident[k] else Rl @ frame_R[k]
+        Rs.append(RP @ LJ[k])
+        RPs.append(RP)
+        Rls.append(Rl)
+    R, RP, Rl = stack(Rs, -3), stack(RPs, -3), stack(Rls, -3)
+    # the translation's frame: the parent's for a free joint, the joint frame for a custom one
+    if st.free:
+        RT = RP.copy()
+        RT[..., st.free, :, :] = Rl[..., st.free, :, :]
+    else:
+        RT = RP
+    tree = (lambda x: _level_sum(st, x)) if exact else (lambda x: st.chain @ x)
+    d = mv(Rl, offsets)
+    if st.any_translation:
+        t_w, td, tdd = _split(_mv_stack(RT, L.tv))
+        d = d + t_w
+    w_rel, dw_rel = _split(_mv_stack(RP, L.wv))
+    p = tree(d)
+    w = tree(w_rel)
+    wl = _parents(st, w)
+    Wl = _hat(wl)
+    if st.any_translation:
+        wl_d, wl_w, wl_td = _split(_mv_stack(Wl, stack([d, w_rel, td], -3)))
+        v = tree(wl_d + td)
+    else:
+        wl_d, wl_w = _split(_mv_stack(Wl, stack([d, w_rel], -3)))
+        v = tree(wl_d)
+    dw = tree(dw_rel + wl_w)
+    dwl = _parents(st, dw)
+    Al = _hat(dwl) + Wl @ Wl  # [α_l]x + [ω_l]x²
+    ainc = mv(Al, d)
+    if st.any_translation:
+        ainc = ainc + 2 * wl_td + tdd
+    a = tree(ainc)
     if columns:
-        h, hd, hdd, u, ud, udd = (np.zeros(batch + (n, 3)) for _ in range(6))
-    I3 = np.broadcast_to(np.eye(3), batch + (3, 3))
-    z3 = np.zeros(batch + (3,))
-    for k, seg in enumerate(body.segments):
-        if seg.parent < 0:
-            Rl, pl, vl, al, wl, dwl = I3, z3, z3, z3, z3, z3
-        else:
-            l = seg.parent
-            Rl, pl, vl, al, wl, dwl = R[..., l, :, :], p[..., l, :], v[..., l, :], a[..., l, :], w[..., l, :], dw[..., l, :]
-        sl = body.coord_slice(k)
-        qk, qdk, qddk = q[..., sl], qd[..., sl], qdd[..., sl]
-        RP = Rl @ body.frame_R[k]
-        J, Sk, Sdk, Sddk = seg.joint.jet(qk, qdk, qddk)
-        R[..., k, :, :] = RP @ J
-        o = offsets[..., k, :]
-        custom_t = seg.joint.type != "free" and seg.joint.has_translation
-        if seg.joint.type == "free":
-            o = o + qk[..., :3]
-            td_w, tdd_w = rot.matvec(Rl, qdk[..., :3]), rot.matvec(Rl, qddk[..., :3])
-        elif custom_t:
-            tq, Tq, Tdq, Tddq = seg.joint.translation_jet(qk, qdk, qddk)
-            td_w = rot.matvec(RP, np.einsum("...ij,...j->...i", Tq, qdk))
-            tdd_w = rot.matvec(RP, np.einsum("...ij,...j->...i", Tq, qddk) + np.einsum("...ij,...j->...i", Tdq, qdk))
-        else:
-            td_w = tdd_w = z3
-        d = rot.matvec(Rl, np.broadcast_to(o, batch + (3,)))
-        if custom_t:
-            d = d + rot.matvec(RP, tq)
-        p[..., k, :] = pl + d
-        wl_d = rot.cross(wl, d)
-        v[..., k, :] = vl + wl_d + td_w
-        a[..., k, :] = al + rot.cross(dwl, d) + rot.cross(wl, wl_d) + 2 * rot.cross(wl, td_w) + tdd_w
-        w_loc = np.einsum("...ij,...j->...i", Sk, qdk)
-        w_rel = rot.matvec(RP, w_loc)
-        w[..., k, :] = wl + w_rel
-        dw_loc = np.einsum("...ij,...j->...i", Sk, qddk) + np.einsum("...ij,...j->...i", Sdk, qdk)
-        dw[..., k, :] = dwl + rot.matvec(RP, dw_loc) + rot.cross(wl, w_rel)
-        if columns and seg.joint.ncoords:
-            H = np.swapaxes(RP @ Sk, -1, -2)  # (..., nc, 3)
-            Hd_rel = np.swapaxes(RP @ Sdk, -1, -2)
-            wl_ = wl[..., None, :] if batch else wl
-            dwl_ = dwl[..., None, :] if batch else dwl
-            Hd = rot.cross(wl_, H) + Hd_rel
-            Hdd = (
-                rot.cross(dwl_, H) + rot.cross(wl_, rot.cross(wl_, H))
-                + 2 * rot.cross(wl_, Hd_rel) + np.swapaxes(RP @ Sddk, -1, -2)
-            )
-            h[..., sl, :], hd[..., sl, :], hdd[..., sl, :] = H, Hd, Hdd
-            if seg.joint.type == "free":
-                U = np.swapaxes(Rl, -1, -2)  # columns of R_l as rows
-                Ud = rot.cross(wl_, U)
-                Udd = rot.cross(dwl_, U) + rot.cross(wl_, Ud)
-                tsl = slice(sl.start, sl.start + 3)
-                u[..., tsl, :], ud[..., tsl, :], udd[..., tsl, :] = U, Ud, Udd
-            elif custom_t:
-                U = np.swapaxes(RP @ Tq, -1, -2)  # (..., nc, 3)
-                Ud_rel = np.swapaxes(RP @ Tdq, -1, -2)
-                Ud = rot.cross(wl_, U) + Ud_rel
-                Udd = (rot.cross(dwl_, U) + rot.cross(wl_, rot.cross(wl_, U)) + 2 * rot.cross(wl_, Ud_rel)
-                       + np.swapaxes(RP @ Tddq, -1, -2))
-                u[..., sl, :], ud[..., sl, :], udd[..., sl, :] = U, Ud, Udd
-    if columns:
-        return Kinematics(R, p, v, a, w, dw, q, qd, qdd, h, hd, hdd, u, ud, udd)
+        return Kinematics(R, p, v, a, w, dw, q, qd, qdd, *_columns(body, st, L, RP, Rl, Wl, Al))
     return Kinematics(R, p, v, a, w, dw, q, qd, qdd)
 
 
-def _forward_one(body: Body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, offsets: np.ndarray,
-                 columns: bool) -> Kinematics:
-    """:func:`forward` for one frame: the same recursion with 3x3 matrix products (the filter's hot path)."""
-    S, n = body.nsegments, body.ncoords
-    R = np.empty((S, 3, 3))
-    p, v, a, w, dw = (np.empty((S, 3)) for _ in range(5))
-    if columns:
-        h, hd, hdd, u, ud, udd = (np.zeros((n, 3)) for _ in range(6))
-    Wd: list[np.ndarray] = []  # per segment: [ω]x, [α]x + [ω]x²
-    I3, Z33, z3 = np.eye(3), np.zeros((3, 3)), np.zeros(3)
-    for k, seg in enumerate(body.segments):
-        l = seg.parent
-        if l < 0:
-            Rl, pl, vl, al, wl, dwl, Wl, Al = I3, z3, z3, z3, z3, z3, Z33, Z33
-        else:
-            Rl, pl, vl, al, wl, dwl = R[l], p[l], v[l], a[l], w[l], dw[l]
-            Wl, Al = Wd[l]
-        sl = body.coord_slice(k)
-        qk, qdk, qddk = q[sl], qd[sl], qdd[sl]
-        RP = Rl @ body.frame_R[k]
-        J, Sk, Sdk, Sddk = seg.joint.jet(qk, qdk, qddk)
-        R[k] = RP @ J
-        o = offsets[k]
-        free = seg.joint.type == "free"
-        custom_t = not free and seg.joint.has_translation
-        if free:
-            o = o + qk[:3]
-        d = Rl @ o
-        if custom_t:
-            tq, Tq, Tdq, Tddq = seg.joint.translation_jet(qk, qdk, qddk)
-            d = d + RP @ tq
-        p[k] = pl + d
-        vk = vl + Wl @ d
-        ak = al + Al @ d
-        if free or custom_t:
-            if free:
-                td, tdd = Rl @ qdk[:3], Rl @ qddk[:3]
-            else:
-                td, tdd = RP @ (Tq @ qdk), RP @ (Tq @ qddk + Tdq @ qdk)
-            vk = vk + td
-            ak = ak + 2 * (Wl @ td) + tdd
-        v[k], a[k] = vk, ak
-        w_rel = RP @ (Sk @ qdk)
-        wk = wl + w_rel
-        w[k] = wk
-        dwk = dwl + RP @ (Sk @ qddk + Sdk @ qdk) + Wl @ w_rel
-        dw[k] = dwk
-        Wk = rot.hat(wk)
-        Wd.append((Wk, rot.hat(dwk) + Wk @ Wk))
-        if columns and seg.joint.ncoords:
-            H = RP @ Sk  # (3, nc) world axes as columns
-            Hd_rel = RP @ Sdk
-            h[sl] = H.T
-            hd[sl] = (Wl @ H + Hd_rel).T
-            hdd[sl] = (Al @ H + 2 * (Wl @ Hd_rel) + RP @ Sddk).T
-            if free:
-                tsl = slice(sl.start, sl.start + 3)
-                u[tsl] = Rl.T
-                ud[tsl] = (Wl @ Rl).T
-                udd[tsl] = (Al @ Rl).T
-            elif custom_t:
-                U, Ud_rel = RP @ Tq, RP @ Tdq
-                u[sl] = U.T
-                ud[sl] = (Wl @ U + Ud_rel).T
-                udd[sl] = (Al @ U + 2 * (Wl @ Ud_rel) + RP @ Tddq).T
-    if columns:
-        return Kinematics(R, p, v, a, w, dw, q, qd, qdd, h, hd, hdd, u, ud, udd)
-    return Kinematics(R, p, v, a, w, dw, q, qd, qdd)
+@dataclass(frozen=True, eq=False)
+class _Statics:
+    parents: tuple[int, ...]
+    parent_ext: np.ndarray  # (S,) parent index, -1 (an appended zero row) for roots
+    frame_identity: tuple[bool, ...]  # exp(frame) is exactly the identity
+    free: list[int]  # segments with a free joint
+    free_coords: np.ndarray  # the translational coordinates of the free joints
+    free_coord_segment: np.ndarray  # their segments
+    any_translation: bool  # a free joint or a custom joint with translations
+    chain: np.ndarray  # (S, S) 0/1: [k, m] m is k or an ancestor of k
+    levels: tuple[tuple[np.ndarray, np.ndarray], ...]  # (segments, their parents) at depth 1, 2, ...
+
+
+def _statics(body: Body) -> _Statics:
+    st = body.__dict__.get("_kinematics_statics")
+    if st is None:
+        parents = tuple(s.parent for s in body.segments)
+        depth: list[int] = []
+        for l in parents:
+            depth.append(0 if l < 0 else depth[l] + 1)
+        levels = tuple(
+            (np.array([k for k, dk in enumerate(depth) if dk == lev], dtype=np.intp),
+             np.array([parents[k] for k, dk in enumerate(depth) if dk == lev], dtype=np.intp))
+            for lev in range(1, max(depth, default=0) + 1))
+        free = [k for k, s in enumerate(body.segments) if s.joint.type == "free"]
+        fc = [body.coord_start[k] + i for k in free for i in range(3)]
+        st = _Statics(parents, np.array(parents, dtype=np.intp),
+                      tuple(bool(np.array_equal(F, np.eye(3))) for F in body.frame_R), free,
+                      np.array(fc, dtype=np.intp), np.array([k for k in free for _ in range(3)], dtype=np.intp),
+                      any(s.joint.has_translation for s in body.segments),
+                      np.array(body.chain_segments, dtype=float), levels)
+        object.__setattr__(body, "_kinematics_statics", st)
+    return st
+
+
+def _level_sum(st: _Statics, x: np.ndarray) -> np.ndarray:
+    """``y_k = y_parent + x_k`` down the tree, one level at a time (``x`` ``(..., S, 3)``)."""
+    x = x.copy()
+    for idx, par in st.levels:
+        x[..., idx, :] = x[..., par, :] + x[..., idx, :]
+    return x
+
+
+def _parents(st: _Statics, x: np.ndarray) -> np.ndarray:
+    """``x`` of each segment's parent, zero for the roots."""
+    ext = np.concatenate([x, np.zeros(x.shape[:-2] + (1, 3))], -2)
+    return ext[..., st.parent_ext, :]
+
+
+_HAT = np.zeros((3, 9))  # hat(v).reshape(9) = v @ _HAT
+_HAT[2, 1], _HAT[1, 2], _HAT[2, 3], _HAT[0, 5], _HAT[1, 6], _HAT[0, 7] = -1.0, 1.0, 1.0, -1.0, -1.0, 1.0
+_HAT.setflags(write=False)
+
+
+def _hat(v: np.ndarray) -> np.ndarray:
+    """:func:`.rotations.hat` of a stack of vectors (one matrix product; the same values)."""
+    return (v @ _HAT).reshape(v.shape[:-1] + (3, 3))
+
+
+def _mv_stack(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``M_s @ X[..., j, s, :]`` for every ``j``: ``(..., S, 3, 3), (..., J, S, 3) -> (..., J, S, 3)`` (one
+    matrix product of ``(3, 3)`` by ``(3, J)`` per segment)."""
+    if X.size > 3000:  # many frames: nine products of whole arrays are quicker than many tiny matrix products
+        Mj = M[..., None, :, :, :]
+        x0, x1, x2 = X[..., 0], X[..., 1], X[..., 2]
+        out = np.empty(np.broadcast_shapes(Mj.shape[:-1], X.shape))
+        for i in range(3):
+            out[..., i] = Mj[..., i, 0] * x0 + Mj[..., i, 1] * x1 + Mj[..., i, 2] * x2
+        return out
+    b = X.ndim - 3
+    lead = tuple(range(b))
+    return (M @ X.transpose(lead + (b + 1, b + 2, b))).transpose(lead + (b + 2, b, b + 1))
+
+
+def _split(X: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The ``J`` stacked quantities of ``(..., J, S, 3)``."""
+    return tuple(X[..., j, :, :] for j in range(X.shape[-3]))
+
+
+def _columns(body: Body, st: _Statics, L, RP, Rl, Wl, Al):
+    """The Jacobian columns of every coordinate at once: ``h = R_P S``, ``u = R_T T`` (``R_T`` the frame the
+    translation is along: the parent's for a free joint, the joint frame for a custom one) and their time
+    derivatives, ``ḣ = ω_l × h + R_P S'``, ``ḧ = (α_l × + ω_l × ω_l ×) h + 2 ω_l × R_P S' + R_P S''`` (the same
+    for ``u``), with ``ω_l``, ``α_l`` those of the coordinate's parent segment."""
+    cs = body.coord_segment
+    F = RP[..., cs, :, :]  # a free joint's translational coordinates (S = 0 there) take the parent's frame
+    if len(st.free_coords):
+        F[..., st.free_coords, :, :] = Rl[..., st.free_coord_segment, :, :]
+    X = _mv_stack(F, L.rows)  # h, R S', R S'', u, R T', R T''
+    Wc, Ac = Wl[..., cs, :, :], Al[..., cs, :, :]
+    Y = _mv_stack(Wc, X[..., [0, 3, 1, 4], :, :])  # ω_l × (h, u, R S', R T')
+    Z = _mv_stack(Ac, X[..., [0, 3], :, :])  # (α_l × + ω_l × ω_l ×) (h, u)
+    first = Y[..., :2, :, :] + X[..., [1, 4], :, :]
+    second = Z + 2 * Y[..., 2:, :, :] + X[..., [2, 5], :, :]
+    return (X[..., 0, :, :], first[..., 0, :, :], second[..., 0, :, :],
+            X[..., 3, :, :], first[..., 1, :, :], second[..., 1, :, :])
 
 
 def point(kin: Kinematics, k: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
