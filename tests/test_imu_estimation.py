@@ -40,6 +40,12 @@ def _params(model):
     return build_params(model.body, model.sensors, o.calibration, o.offset_drift, o.sensor_drift)
 
 
+def _ratio(res, sim, name: str, late: np.ndarray) -> float:
+    """RMS over the frames ``late`` of error / reported std of the quantity ``name``."""
+    e = res.value(name) - sim.truth[:, sim.truth_columns.index(name)]
+    return float(np.sqrt(np.mean((e / res.std(name))[late] ** 2)))
+
+
 def _in_span(G: np.ndarray, v: np.ndarray) -> float:
     """The fraction of ``v``'s norm inside span(G) (G orthonormal)."""
     return float(np.linalg.norm(G.T @ v) / np.linalg.norm(v))
@@ -123,8 +129,7 @@ def test_imu_only_error_bars_are_honest_or_conservative():
     late = sim.time >= sim.time[-1] / 2
 
     def ratio(name):
-        e = res.value(name) - sim.truth[:, sim.truth_columns.index(name)]
-        return float(np.sqrt(np.mean((e / res.std(name))[late] ** 2)))
+        return _ratio(res, sim, name, late)
 
     joints = ["seg2.rx", "seg2.ry", "seg2.rz", "seg3_play.ry", "seg3_play.rz", "seg3.angle", "seg4.angle",
               "seg5.angle"]
@@ -133,3 +138,50 @@ def test_imu_only_error_bars_are_honest_or_conservative():
     params = [n for n in res.names if ".offset." in n or n.startswith("imu")]
     rp = np.array([ratio(n) for n in params])
     assert np.sqrt(np.mean(rp**2)) < 2.0, dict(zip(params, rp.round(2)))
+
+
+def fullbody_imus():
+    """The built-in fullbody with its markers replaced by an accelerometer and a gyroscope per segment, placed
+    where the segment's markers are on average (the surface), positions 2 cm and rotations 0.05 rad from the
+    prior, gyroscope biases 0.01 rad/s; noise 0.1 m/s² and 0.01 rad/s."""
+    from importlib.resources import files
+
+    spec = tomllib.loads(files("kinefuse.model.builtin").joinpath("fullbody.toml").read_text())
+    markers = spec.pop("sensors")
+    spec.pop("estimation", None)
+    spec["sensors"] = []
+    for seg in spec["segments"]:
+        on = [m["position"] for m in markers if m["segment"] == seg["name"]]
+        p = np.mean(on, 0).round(3).tolist() if on else [0.0, 0.0, 0.0]
+        spec["sensors"] += [
+            {"name": f"{seg['name']}_acc", "type": "accel", "segment": seg["name"], "position": p,
+             "position_std": 0.02, "rotation_std": 0.05, "noise": 0.1},
+            {"name": f"{seg['name']}_gyr", "type": "gyro", "segment": seg["name"], "rotation_std": 0.05,
+             "bias_std": 0.01, "noise": 0.01},
+        ]
+    return load_model(spec)
+
+
+def test_fullbody_from_imus_alone_has_honest_error_bars():
+    """Issue 6 item 6: fullbody (38 coordinates) from 15 accelerometers and 15 gyroscopes, 222 calibration
+    parameters drawn from their priors, white-jerk movement, 10 s at 50 Hz, the filter. Over the second half,
+    error / std measured (seed 1, 2026-12-14): coordinates 0.19-2.24 (RMS over them 0.9; the pelvis position
+    drifts hundreds of metres, as double-integrated accelerations do, and says so), rates 0.27-1.96,
+    accelerations 0.64-1.85, parameters RMS 0.92 (max 2.82)."""
+    model = fullbody_imus()
+    sim = simulate(model, SimOptions(duration=10.0, rate=50.0, seed=1, motion="random"))
+    res = estimate(model, sim.recording)
+    late = sim.time >= sim.time[-1] / 2
+
+    def ratio(name):
+        return _ratio(res, sim, name, late)
+
+    coords = list(model.body.coord_names)
+    for group, names, top in (("coordinates", coords, 2.7), ("rates", [c + ".vel" for c in coords], 2.5),
+                              ("accelerations", [c + ".acc" for c in coords], 2.5),
+                              ("parameters", [n for n in res.names if ".offset." in n or "_acc." in n
+                                              or "_gyr." in n], 3.5)):
+        r = np.array([ratio(n) for n in names])
+        pooled = float(np.sqrt(np.mean(r**2)))
+        assert 0.5 < pooled < 1.5, (group, pooled)
+        assert r.max() < top, (group, dict(zip(names, r.round(2))))

@@ -171,6 +171,22 @@ class Result:
                     off[:, i, k] = self.value(f"{seg}.offset.{ax}")
         return off
 
+    def sensor_params(self, sensor) -> np.ndarray:
+        """A sensor's parameters per frame, ``(T, p)``: the estimate where it is a state, else its prior mean."""
+        params = np.broadcast_to(sensor.mean, (len(self.time), len(sensor.mean))).copy()
+        for k, name in enumerate(sensor.qualified_param_names()):
+            if name in self.names:
+                params[:, k] = self.value(name)
+        return params
+
+    def _on_my_times(self, recording: Recording | str | Path, lab_axes: Sequence[str] | None) -> Recording:
+        """``recording`` (read if a path), which must have this result's times."""
+        rec = recording if isinstance(recording, Recording) else read_recordings([recording], lab_axes)
+        if len(rec.time) != len(self.time) or not np.allclose(rec.time, self.time, atol=1e-9):
+            raise SpecError(f"{rec.source}: its times are not this result's ({len(rec.time)} frames against "
+                            f"{len(self.time)})")
+        return rec
+
     def marker_errors(self, recording: Recording | str | Path, markers: Sequence[str] | None = None,
                       lab_axes: Sequence[str] | None = None) -> tuple[tuple[str, ...], np.ndarray]:
         """The distance (m) between each marker of ``recording`` and the model's marker, with this result's
@@ -180,20 +196,11 @@ class Result:
         :func:`kinefuse.analysis.markers.marker_error_rms` of it over the markers OpenSim's IK used."""
         from .analysis.markers import model_marker_positions
 
-        rec = recording if isinstance(recording, Recording) else read_recordings([recording], lab_axes)
-        if len(rec.time) != len(self.time) or not np.allclose(rec.time, self.time, atol=1e-9):
-            raise SpecError(f"{rec.source}: its times are not this result's ({len(rec.time)} frames against "
-                            f"{len(self.time)})")
+        rec = self._on_my_times(recording, lab_axes)
         have = set(rec.columns)
         sensors = [s for s in self.model.sensors if s.kind == "marker" and f"{s.name}.x" in have
                    and (markers is None or s.name in markers)]
-        positions = {}
-        for s in sensors:
-            x = np.broadcast_to(s.mean[:3], (len(self.time), 3)).copy()
-            for k, ax in enumerate("xyz"):
-                if f"{s.name}.position.{ax}" in self.names:
-                    x[:, k] = self.value(f"{s.name}.position.{ax}")
-            positions[s.name] = x
+        positions = {s.name: self.sensor_params(s)[:, :3] for s in sensors}
         q = np.stack([self.value(c) for c in self.model.body.coord_names], 1)
         pred = model_marker_positions(self.model, q, self.offsets(), positions)
         names = tuple(positions)
@@ -211,10 +218,7 @@ class Result:
         from .model.kinematics import forward
         from .model.rotations import quat_conj, quat_mul, rotvec_from_quat
 
-        rec = recording if isinstance(recording, Recording) else read_recordings([recording], lab_axes)
-        if len(rec.time) != len(self.time) or not np.allclose(rec.time, self.time, atol=1e-9):
-            raise SpecError(f"{rec.source}: its times are not this result's ({len(rec.time)} frames against "
-                            f"{len(self.time)})")
+        rec = self._on_my_times(recording, lab_axes)
         have = set(rec.columns)
         chosen = [s for s in self.model.sensors if s.kind == "orientation" and f"{s.name}.qw" in have
                   and (sensors is None or s.name in sensors)]
@@ -222,11 +226,7 @@ class Result:
         kin = forward(self.model.body, q, offsets=self.offsets())
         errors = []
         for s in chosen:
-            params = np.broadcast_to(s.mean, (len(self.time), len(s.mean))).copy()
-            for k, pn in enumerate(s.qualified_param_names()):
-                if pn in self.names:
-                    params[:, k] = self.value(pn)
-            pred = s.predict(self.model.body, kin, params)
+            pred = s.predict(self.model.body, kin, self.sensor_params(s))
             z = rec.select(s.name, ("qw", "qx", "qy", "qz"))
             z = z / np.linalg.norm(z, axis=1, keepdims=True)
             errors.append(np.linalg.norm(rotvec_from_quat(quat_mul(quat_conj(pred), z)), axis=1))
