@@ -380,24 +380,28 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
     kept, ``measure`` at the prediction for it, and the sensors dropped."""
     r, H = frame.measure(X)
     HP = H @ P
+    by_dim: dict[int, list[tuple[int, int]]] = {}  # reading dimension -> (sensor, first row), gated ones only
+    for i, rows in frame.rows:
+        d = rows.stop - rows.start
+        if np.isfinite(gates[d]):
+            by_dim.setdefault(d, []).append((i, rows.start))
+    dropped: list[int] = []
+    if not by_dim:  # no gate (outlier_probability = 0)
+        return frame, (r, H, HP), dropped
     full = frame if frame.use_params or not frame.layout.nparams else _Frame(frame.layout, frame.present, True)
     Hg = H if full is frame else full.measure(X)[1]
     HgP = HP if full is frame else Hg @ P
     A = None
     if frame.layout.G.shape[1]:
         A = full.alpha_jacobian(X) + (Hg @ D if D is not None and D.shape[1] else 0.0)
-    dropped = []
-    for i, rows in frame.rows:
-        Hs = Hg[rows]
-        S = HgP[rows] @ Hs.T + np.eye(rows.stop - rows.start)
+    for d, items in by_dim.items():  # every sensor of one dimension in one batch
+        idx = np.array([start + np.arange(d) for _, start in items])  # (k, d) rows
+        S = np.einsum("kin,kjn->kij", HgP[idx], Hg[idx]) + np.eye(d)
         if A is not None:
-            S += A[rows] @ A[rows].T
-        try:
-            nis = float(r[rows] @ np.linalg.solve(S, r[rows]))
-        except np.linalg.LinAlgError:
-            continue
-        if nis > gates[rows.stop - rows.start]:
-            dropped.append(i)
+            S += np.einsum("kia,kja->kij", A[idx], A[idx])
+        rk = r[idx]  # S is positive definite (H P Hᵀ + A Aᵀ + I): the solve cannot fail
+        nis = np.sum(rk * np.linalg.solve(S, rk[..., None])[..., 0], axis=1)
+        dropped += [items[j][0] for j in np.flatnonzero(nis > gates[d])]
     if not dropped:
         return frame, (r, H, HP), []
     kept = frame.without(set(dropped))
