@@ -115,7 +115,7 @@ class Result:
         n3 = 3 * self.model.body.ncoords
         summary["parameters"] = {
             name: {"value": float(o.mean[-1, n3 + i]), "std": float(o.std[-1, n3 + i]),
-                   "prior": float(o.layout.params.mean[i]), "prior_std": float(o.layout.params.std[i]),
+                   "prior": float(o.layout.params.mean[i]), "prior_std": float(o.layout.params.prior_std[i]),
                    "unit": _unit(name, self.model)}
             for i, name in enumerate(o.layout.params.names)
         }
@@ -323,7 +323,7 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     lab_axes`` entry of the ``config`` file, else the file's axes as they are). The ``config`` file may also add
     sensors to the model (``[[sensors]]`` tables as in a model spec: e.g. IMUs on an ``.osim`` model), lock
     OpenSim coordinates (``[model] locked = [names]``: held at their default) and set priors (``[priors]``:
-    ``position_std``, ``offset_std``, ``initial_std``, name pattern -> std). ``ik_setup``: an OpenSim IK setup XML whose marker
+    ``position_std``, ``offset_std``, ``initial_std``, ``scale_std``, name pattern -> std). ``ik_setup``: an OpenSim IK setup XML whose marker
     weights become noise stds and whose coordinate tasks become priors (:mod:`kinefuse.io.ik_setup`); as
     OpenSim's IK, it then has no outlier gate unless the model's or the config's ``[estimation]`` sets
     ``outlier_probability`` (an ``options`` object given here is used as it is).
@@ -348,7 +348,7 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         priors = _priors_table(config)
         if priors:
             model = with_prior_stds(model, priors.get("position_std"), priors.get("offset_std"),
-                                    f"{config}: priors", priors.get("initial_std"))
+                                    f"{config}: priors", priors.get("initial_std"), priors.get("scale_std"))
     if method not in ("filter", "smoother"):
         raise SpecError(f"--method: must be filter or smoother, got {method!r}")
     if options is None:
@@ -454,13 +454,13 @@ def _priors_table(config: str | Path) -> dict:
     table = data.get("priors", {})
     if not isinstance(table, dict):
         raise SpecError(f"{config}: priors: must be a table")
-    known = ("position_std", "offset_std", "initial_std")
+    known = ("position_std", "offset_std", "initial_std", "scale_std")
     unknown = sorted(set(table) - set(known))
     if unknown:
         raise SpecError(f"{config}: priors: unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
     for key, sub in table.items():
         if not isinstance(sub, dict):
-            unit = "rad or m" if key == "initial_std" else "m"
+            unit = {"initial_std": "rad or m", "scale_std": "relative"}.get(key, "m")
             raise SpecError(f"{config}: priors.{key}: must be a table of name pattern = std ({unit})")
     return table
 

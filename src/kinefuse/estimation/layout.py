@@ -32,6 +32,18 @@ class ParamIndex:
     drift: np.ndarray  # (m_p,) random-walk std per sqrt(s)
     offset_flat: np.ndarray  # (m_o,) index into the flattened (S*3) offsets of each estimated offset
     sensor_slices: tuple[tuple[int, np.ndarray, np.ndarray], ...]  # (sensor idx, own param idx, p idx)
+    # lower Cholesky factor of the prior covariance when it is not diagonal (segment scale priors), else None
+    factor: np.ndarray | None = None
+
+    def whiten(self, M: np.ndarray) -> np.ndarray:
+        """``L M``, ``L`` the prior covariance's Cholesky factor (``diag(std)`` unless correlated): the map from
+        whitened parameters (prior ``N(0, I)``) to parameters, applied to rows of ``M`` (m_p x k)."""
+        return self.std[:, None] * M if self.factor is None else self.factor @ M
+
+    @property
+    def prior_std(self) -> np.ndarray:
+        """The marginal prior std of each parameter (``std`` unless a scale prior adds to it)."""
+        return self.std if self.factor is None else np.sqrt(np.sum(self.factor**2, axis=1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,12 +78,12 @@ class StateLayout:
     @cached_property
     def T(self) -> np.ndarray:
         """``∂p/∂β = diag(σ_p) N`` (``m_p × r``)."""
-        return self.params.std[:, None] * self.N
+        return self.params.whiten(self.N)
 
     @cached_property
     def T_alpha(self) -> np.ndarray:
         """``∂p/∂α = diag(σ_p) G`` (``m_p × g``): how the held combinations would move the parameters."""
-        return self.params.std[:, None] * self.G
+        return self.params.whiten(self.G)
 
     def kinematic_names(self) -> list[str]:
         c = list(self.body.coord_names)
@@ -129,5 +141,38 @@ def build_params(body: Body, sensors: tuple[Sensor, ...], calibration: str, offs
                 std.append(s.std[j])
                 drift.append(d)
             slices.append((i, own, pidx))
-    return ParamIndex(tuple(names), np.array(mean, float), np.array(std, float), np.array(drift, float),
-                      np.array(offset_flat, int), tuple(slices))
+    mean_a, std_a = np.array(mean, float), np.array(std, float)
+    return ParamIndex(tuple(names), mean_a, std_a, np.array(drift, float), np.array(offset_flat, int),
+                      tuple(slices), _scale_factor(body, sensors, tuple(names), mean_a, std_a))
+
+
+def _scale_factor(body: Body, sensors: tuple[Sensor, ...], names: tuple[str, ...], mean: np.ndarray,
+                  std: np.ndarray) -> np.ndarray | None:
+    """The prior covariance's Cholesky factor when segments have a ``scale_std``, else None.
+
+    A segment of relative size ``1 + s``, ``s ~ N(0, scale_std²)``, moves what is fixed in its frame with it:
+    its children's joint offsets and its sensors' positions, each by ``s`` times its prior mean. So the prior
+    covariance is ``diag(std²) + Σ_k scale_std_k² v_k v_kᵀ``, ``v_k`` those prior means (zero elsewhere): a
+    marker and the joint centre near it move together when the segment is longer, as a scaling moves them.
+    Only estimated parameters take part."""
+    scaled = [(k, seg.scale_std) for k, seg in enumerate(body.segments) if seg.scale_std > 0]
+    if not scaled or not names:
+        return None
+    index = {name: i for i, name in enumerate(names)}
+    cov = np.diag(std**2)
+    for k, s in scaled:
+        v = np.zeros(len(names))
+        for child in body.segments:
+            if child.parent == k:
+                for c in "xyz":
+                    i = index.get(f"{child.name}.offset.{c}")
+                    if i is not None:
+                        v[i] = mean[i]
+        for sensor in sensors:
+            if sensor.segment == k:
+                for c in "xyz":
+                    i = index.get(f"{sensor.name}.position.{c}")
+                    if i is not None:
+                        v[i] = mean[i]
+        cov += s**2 * np.outer(v, v)
+    return np.linalg.cholesky(cov)

@@ -46,7 +46,8 @@ def parameter_jacobians(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
     present = [(i, s.predict(body, kin, s.mean)) for i, s in enumerate(sensors)]
     _, Hx, Hp = stack(body, sensors, params, present, means, state, kin)
     noise = np.concatenate([s.noise for s in sensors])[:, None]
-    return Hx / noise, Hp * params.std / noise
+    Hw = Hp * params.std if params.factor is None else Hp @ params.factor  # ∂r/∂(whitened parameters)
+    return Hx / noise, Hw / noise
 
 
 def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 30,

@@ -44,8 +44,13 @@ def beta_drift_rate(layout: StateLayout) -> np.ndarray:
     """``Q_β / dt`` (r x r)."""
     if not layout.nparams:
         return np.zeros((0, 0))
-    d = layout.params.drift / layout.params.std
-    return layout.N.T @ (d[:, None] ** 2 * layout.N)
+    p = layout.params
+    if p.factor is None:
+        d = p.drift / p.std
+        return layout.N.T @ (d[:, None] ** 2 * layout.N)
+    # the random walk is in the parameters (diag(drift²) per second); in whitened ones it is L⁻¹ diag(drift²) L⁻ᵀ
+    W = np.linalg.solve(p.factor, np.diag(p.drift))
+    return layout.N.T @ W @ W.T @ layout.N
 
 
 def predict_rows(layout: StateLayout, M: np.ndarray, dt: float) -> np.ndarray:

@@ -35,6 +35,9 @@ class Segment:
     initial_std: np.ndarray  # (ncoords,)
     jerk_std: float | None = None  # per-segment override of the white-jerk intensity
     range: np.ndarray | None = None  # (ncoords, 2) plausible range of each coordinate (simulation)
+    # kinefuse extension: prior std of a common relative size change of the segment (its children's joint
+    # offsets and its sensors' positions scale together; 0 = none; see estimation.layout.build_params)
+    scale_std: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("offset", "offset_std", "frame", "initial", "initial_std"):

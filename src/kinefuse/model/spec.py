@@ -25,7 +25,7 @@ BUILTIN_MODELS = ("arm7", "fullbody")
 
 _SEGMENT_KEYS = {
     "name", "parent", "joint", "offset", "offset_std", "frame", "initial", "initial_std",
-    "sequence", "axis", "coords", "jerk_std", "range", "drives",
+    "sequence", "axis", "coords", "jerk_std", "range", "drives", "scale_std",
 }
 _MODEL_KEYS = {"name", "gravity", "magnetic_field", "description"}
 _TOP_KEYS = {"model", "segments", "sensors", "estimation"}
@@ -388,6 +388,7 @@ def parse_spec(data: dict[str, Any], source: str = "<spec>") -> ModelSpec:
                 initial_std=vector(w, t, "initial_std", n, default=1.0, nonneg=True, scalar_ok=True),
                 jerk_std=number(w, t, "jerk_std", positive=True),
                 range=rng,
+                scale_std=number(w, t, "scale_std", default=0.0, nonneg=True),
             )
         )
         index[sname] = i

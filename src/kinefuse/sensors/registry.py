@@ -110,12 +110,15 @@ def with_sensors(model: Model, tables: list[dict], where: str = "sensors") -> Mo
 
 def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
                     offset_std: dict[str, float] | None = None, where: str = "priors",
-                    initial_std: dict[str, float] | None = None) -> Model:
+                    initial_std: dict[str, float] | None = None,
+                    scale_std: dict[str, float] | None = None) -> Model:
     """``model`` rebuilt with new prior stds: ``position_std`` maps sensor-name patterns (``fnmatch``, e.g.
     ``"*ASIS"``, ``"*"``) to the placement std (m) of the sensors they match, ``offset_std`` segment-name
     patterns to the offset std (m), ``initial_std`` coordinate-name patterns (the names of ``states.csv``,
     ``<segment>.<coord>``, e.g. ``"pelvis.*"``, ``"*.knee_angle_r"``) to the prior std of those coordinates at the
-    first frame (rad, or m for translations). Later patterns win over earlier ones. A pattern that matches
+    first frame (rad, or m for translations), ``scale_std`` segment-name patterns to the prior std of the
+    segment's relative size (its children's offsets and its sensors' positions scaled together; see
+    :func:`kinefuse.estimation.layout.build_params`). Later patterns win over earlier ones. A pattern that matches
     nothing, or a sensor without a placement, is a one-line :class:`SpecError` (``where`` names the table)."""
     raw = copy.deepcopy(model.raw)
     if not raw.get("segments"):
@@ -139,14 +142,16 @@ def with_prior_stds(model: Model, position_std: dict[str, float] | None = None,
         if t.get("name") in initial:
             t["initial_std"] = initial[t["name"]]
     for key, patterns, items in (("position_std", position_std, raw.get("sensors", [])),
-                                 ("offset_std", offset_std, raw["segments"])):
+                                 ("offset_std", offset_std, raw["segments"]),
+                                 ("scale_std", scale_std, raw["segments"])):
         for pattern, std in (patterns or {}).items():
             hits = [t for t in items if fnmatch.fnmatchcase(str(t.get("name", "")), pattern)]
             if not hits:
                 what = "sensor" if key == "position_std" else "segment"
                 raise SpecError(f"{where}.{key}: {pattern!r} matches no {what} of {model.source}")
             if isinstance(std, bool) or not isinstance(std, (int, float)) or not math.isfinite(std) or std < 0:
-                raise SpecError(f"{where}.{key}: {pattern!r}: the std must be a number >= 0 (m), got {std!r}")
+                unit = "relative" if key == "scale_std" else "m"
+                raise SpecError(f"{where}.{key}: {pattern!r}: the std must be a number >= 0 ({unit}), got {std!r}")
             for t in hits:
                 if key == "position_std" and "position.x" not in SENSOR_TYPES[t["type"]].param_names:
                     raise SpecError(f"{where}.{key}: {pattern!r} matches sensor {t['name']!r}, which has no "
