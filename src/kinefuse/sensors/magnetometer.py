@@ -1,4 +1,9 @@
-"""Magnetometer: reading ``x y z`` = ``R_sᵀ R_kᵀ m``, ``m`` the model's magnetic field (world frame)."""
+"""Magnetometer: reading ``x y z`` = ``R_sᵀ R_kᵀ m + bias``, ``m`` the model's magnetic field (world frame).
+
+``R_s = exp(rotation)``. ``bias`` (default 0, ``bias_std`` 0: not estimated) is a hard-iron offset in the
+sensor frame, in the unit of ``m``: a kinefuse extension (FORMATS names ``bias`` for the gyroscope and the
+accelerometer); its states are ``<sensor>.bias.x|y|z`` as for the gyroscope.
+"""
 
 from __future__ import annotations
 
@@ -15,13 +20,13 @@ from .base import (Jacobian, Sensor, check_fields, common, param_block, reject_p
 class Magnetometer(Sensor):
     kind = "magnetometer"
     components = ("x", "y", "z")
-    param_names = ("rotation.x", "rotation.y", "rotation.z")
+    param_names = ("rotation.x", "rotation.y", "rotation.z", "bias.x", "bias.y", "bias.z")
     blocks = ("q", "params")
-    spec_fields = frozenset({"position", "position_std", "rotation", "rotation_std"})
+    spec_fields = frozenset({"position", "position_std", "rotation", "rotation_std", "bias", "bias_std"})
 
     def predict(self, body, kin, params):
         m = rot.tmatvec(kin.R[..., self.segment, :, :], body.magnetic_field)
-        return rot.tmatvec(rot.exp(params[..., 0:3]), m)
+        return rot.tmatvec(rot.exp(params[..., 0:3]), m) + params[..., 3:6]
 
     def jacobian(self, body, state, kin, params, z=None):
         k, n = self.segment, body.ncoords
@@ -30,7 +35,8 @@ class Magnetometer(Sensor):
         Hq = np.zeros((3, n))
         Hq[:, chain] = -M @ rot.cross(kin.h[chain], body.magnetic_field).T
         y = M @ body.magnetic_field
-        return Jacobian(q=Hq, params=rot.hat(y) @ rot.right_jacobian(params[0:3]))
+        Hp = np.concatenate([rot.hat(y) @ rot.right_jacobian(params[0:3]), np.eye(3)], 1)
+        return Jacobian(q=Hq, params=Hp)
 
     @classmethod
     def from_spec(cls, table, body, w):
@@ -39,5 +45,6 @@ class Magnetometer(Sensor):
             raise w.err("type", "a magnetometer needs the field of the earth: set [model] magnetic_field")
         reject_position_std(cls, table, w)
         rm, rs = param_block(table, w, "rotation", 3, [0.0, 0.0, 0.0])
-        return cls(segment=segment_of(table, body, w), mean=rm, std=rs, noise=scalar_noise(table, w, 3),
-                   **common(table, w))
+        bm, bs = param_block(table, w, "bias", 3, [0.0, 0.0, 0.0])
+        return cls(segment=segment_of(table, body, w), mean=np.concatenate([rm, bm]),
+                   std=np.concatenate([rs, bs]), noise=scalar_noise(table, w, 3), **common(table, w))

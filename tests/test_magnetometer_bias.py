@@ -1,0 +1,44 @@
+"""A magnetometer's hard-iron offset (``bias``, a kinefuse extension) is estimated like a gyroscope's bias.
+
+The model is docs/models/ring_chain.toml cut to its IMUs (``ring_chain`` of test_imu_estimation), its
+magnetometers given a bias prior of 0.2 and a noise of 0.1 (readings of norm about 0.65); the simulator draws the true biases from
+that prior. No shared data is needed. With the default observability analysis (``frame``) the filter holds at
+their prior the parameters that one frame's readings cannot fix, which here includes those of the IMUs on
+seg1-seg3 (the free base, the spherical joint, the hinge on the play joint): only the magnetometers of seg4 and
+seg5 must learn their bias; every magnetometer's estimate must stay within 3 std of the truth.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from kinefuse.api import estimate
+from kinefuse.sensors import load_model
+from kinefuse.sim.simulate import SimOptions, simulate
+
+from test_imu_estimation import ring_chain  # (tests/ is on sys.path under pytest)
+
+BIAS_STD = 0.2
+
+
+def test_magnetometer_hard_iron_bias_is_estimated():
+    spec = copy.deepcopy(ring_chain(("acc", "gyr", "mag")).raw)
+    mags = [s for s in spec["sensors"] if s["type"] == "magnetometer"]
+    assert len(mags) == 5
+    for s in mags:
+        s["bias_std"] = BIAS_STD
+        s["noise"] = 0.1  # (the model file's noise is for the real trial's disturbed field)
+    model = load_model(spec)
+    sim = simulate(model, SimOptions(duration=8.0, rate=40.0, seed=5, motion="random"))
+    res = estimate(model, sim.recording)
+    for s in mags:
+        cols = [f"{s['name']}.bias.{c}" for c in "xyz"]
+        true = np.array([sim.truth[-1, sim.truth_columns.index(c)] for c in cols])
+        assert np.all(np.abs(true) > 0)  # drawn from the prior (SimOptions miscalibrate=True)
+        est = np.array([res.value(c)[-1] for c in cols])
+        std = np.array([res.std(c)[-1] for c in cols])
+        if s["segment"] in ("seg4", "seg5"):
+            assert np.all(std < 0.25 * BIAS_STD), (s["name"], std)
+        assert np.all(np.abs(est - true) < 3 * std), (s["name"], est, true, std)
