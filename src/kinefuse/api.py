@@ -428,16 +428,22 @@ def _marker_rms(out: FilterOutput, model: Model) -> float | None:
 _CONFIG_TABLES = ("recording", "priors", "model", "sensors")  # a config file's tables besides [estimation]
 
 
+def _config_table(config: str | Path, name: str, known: Sequence[str]) -> tuple[dict, dict]:
+    """The config file's data and its table ``name`` (empty if absent), checked to be a table of ``known`` keys."""
+    data = read_toml(config, "config file")
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        raise SpecError(f"{config}: {name}: must be a table")
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise SpecError(f"{config}: {name}: unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
+    return data, table
+
+
 def _model_tables(config: str | Path) -> tuple[list[dict], list[str] | None]:
     """A config file's ``[[sensors]]`` (sensor tables added to the model) and ``[model] locked`` (OpenSim
     coordinates held at their default), checked."""
-    data = read_toml(config, "config file")
-    table = data.get("model", {})
-    if not isinstance(table, dict):
-        raise SpecError(f"{config}: model: must be a table")
-    unknown = sorted(set(table) - {"locked"})
-    if unknown:
-        raise SpecError(f"{config}: model: unknown key(s) {', '.join(unknown)} (known: locked)")
+    data, table = _config_table(config, "model", ("locked",))
     sensors = data.get("sensors", [])
     if not isinstance(sensors, list) or not all(isinstance(t, dict) for t in sensors):
         raise SpecError(f"{config}: sensors: must be an array of [[sensors]] tables")
@@ -448,16 +454,9 @@ def _model_tables(config: str | Path) -> tuple[list[dict], list[str] | None]:
 
 
 def _priors_table(config: str | Path) -> dict:
-    """The ``[priors]`` table of a config file (``position_std``, ``offset_std``, ``initial_std``: name pattern
-    -> std), checked."""
-    data = read_toml(config, "config file")
-    table = data.get("priors", {})
-    if not isinstance(table, dict):
-        raise SpecError(f"{config}: priors: must be a table")
-    known = ("position_std", "offset_std", "initial_std", "scale_std")
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise SpecError(f"{config}: priors: unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
+    """The ``[priors]`` table of a config file (``position_std``, ``offset_std``, ``initial_std``, ``scale_std``:
+    name pattern -> std), checked."""
+    _, table = _config_table(config, "priors", ("position_std", "offset_std", "initial_std", "scale_std"))
     for key, sub in table.items():
         if not isinstance(sub, dict):
             unit = {"initial_std": "rad or m", "scale_std": "relative"}.get(key, "m")
@@ -467,13 +466,7 @@ def _priors_table(config: str | Path) -> dict:
 
 def _recording_table(config: str | Path) -> dict:
     """The ``[recording]`` table of a config file (``lab_axes``), checked."""
-    data = read_toml(config, "config file")
-    table = data.get("recording", {})
-    if not isinstance(table, dict):
-        raise SpecError(f"{config}: recording: must be a table")
-    unknown = sorted(set(table) - {"lab_axes"})
-    if unknown:
-        raise SpecError(f"{config}: recording: unknown key(s) {', '.join(unknown)} (known: lab_axes)")
+    _, table = _config_table(config, "recording", ("lab_axes",))
     if "lab_axes" in table:
         from .io.markers import lab_rotation
 
