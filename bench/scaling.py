@@ -61,7 +61,15 @@ def main() -> None:
                 lines.append(f"| {label} | {model.body.ncoords} | {m} | {calibration} | {states} | "
                              f"{iters:.1f} | {statistics.median(fps):.1f} |")
                 print(lines[-1], flush=True)
-    text = "\n".join(lines) + "\n"
+    import datetime
+    import platform
+
+    head = (f"# Filter cost against model size\n\nWritten by `python bench/scaling.py --frames {a.frames} --repeats "
+            f"{a.repeats} --out {a.out}` on {datetime.date.today()} (python {platform.python_version()}, one BLAS "
+            "thread). Simulated trials at 100 Hz (seed 1); frames/s is the filter's estimator loop. The cost "
+            "follows the state size and the number of Levenberg-Marquardt iterations: a frame with about as many "
+            "reading components as coordinates (fullbody with 13 markers) takes more iterations.\n\n")
+    text = head + "\n".join(lines) + "\n"
     if a.out:
         a.out.write_text(text)
 
