@@ -56,7 +56,7 @@ class StateLayout:
     warnings: tuple[str, ...] = ()
     # how many coordinate directions the sensors can fix in one frame when all are present, at a generic state
     # (None: all n). Below n when some coordinates are never fixed by one frame's readings: with inertial
-    # sensors only, the root's position and (without a magnetometer) its heading.
+    # sensors only, the root's position.
     coordinate_rank: int | None = None
 
     @property

@@ -130,8 +130,9 @@ def coordinate_rank(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex,
     """How many directions of the coordinates ``θ`` one frame's readings fix when every sensor is present, at
     generic states (the largest rank of the whitened ``∂r/∂θ`` over ``frames`` random configurations, rates and
     accelerations; the relative tolerance is the filter's start-up test). It is ``n`` for markers and pose
-    sensors that see every segment; inertial sensors never fix the root's position, and without a magnetometer
-    not its heading either."""
+    sensors that see every segment; inertial sensors never fix the root's position (``n - 3``: with the rates and
+    accelerations held, the accelerometers do fix the root's heading in this test, through the direction of the
+    world-frame acceleration)."""
     n = body.ncoords
     if not sensors:
         return 0
