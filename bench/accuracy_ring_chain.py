@@ -141,13 +141,14 @@ def joint_errors(res, valid: np.ndarray, rots: list[Rotation], late: np.ndarray)
             rel_est = Rotation.from_rotvec(rv)
             d = (rel_est.inv() * rel).as_rotvec()  # the error in the joint's child frame
             err = np.linalg.norm(d, axis=1)
-            # rotation-vector difference over its std, per component (away from the rotation-vector singularity)
+            # the rotation-vector difference over its std, per component, in the frames counted and away from the
+            # rotation vector's singularity at pi
             dv = rel.as_rotvec() - rv
-            ratio = (dv / sd)[np.linalg.norm(rv, axis=1) < 2.5].ravel() if late.any() else dv.ravel()
+            ratio = (dv / sd)[late & (np.linalg.norm(rv, axis=1) < 2.5)]
             std = np.linalg.norm(sd, axis=1)
         geo = np.linalg.norm((rel_est.inv() * rel).as_rotvec(), axis=1)
-        rl = late if len(ratio) == len(late) else slice(None)
-        rows.append((seg, np.degrees(np.sqrt(np.mean(err[late] ** 2))), float(np.sqrt(np.mean(ratio[rl] ** 2))),
+        ratio = ratio if seg not in HINGES else ratio[late]
+        rows.append((seg, np.degrees(np.sqrt(np.mean(err[late] ** 2))), float(np.sqrt(np.mean(ratio**2))),
                      np.degrees(np.mean(std[late])), np.degrees(np.sqrt(np.mean(geo[late] ** 2)))))
     return rows
 

@@ -27,7 +27,7 @@ def _rows(sensors: str, **overrides):
 
 
 def test_imus_and_markers():
-    # measured: hinges 0.60-0.79 deg, the spherical joint 2.11 deg; error / std 0.54-2.09
+    # measured: hinges 0.60-0.79 deg, the spherical joint 2.11 deg; error / std 0.55-2.09
     rows, facts = _rows("imu-markers")
     assert facts["frames"] > 1300  # 40 Hz and 30 Hz readings on one timeline: most instants are one stream's
     for seg in ("seg3", "seg4", "seg5"):
