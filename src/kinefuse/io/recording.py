@@ -28,6 +28,7 @@ __all__ = ["Recording", "merge", "read_csv", "write_csv"]
 
 #: Times closer than this (s) in different recordings are taken as the same instant by :func:`merge`.
 MERGE_TOLERANCE = 1e-9
+_WRITE_BLOCK = 1000  # rows per write in write_csv
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -336,15 +337,14 @@ def write_csv(path: str | Path, time: np.ndarray, columns: Sequence[str], values
         raise ValueError(f"write_csv({path}): duplicate column names")
     if not np.all(np.isfinite(time)):
         raise ValueError(f"write_csv({path}): time must be finite")
-    table = np.column_stack([time, values]).tolist()
     # repr(float) is the shortest string that reads back to the same float; "nan" tokens become empty cells
-    # (the time column is finite, so every nan follows a comma and no other token starts with "nan").
-    lines = [",".join(map(repr, row)).replace(",nan", ",") for row in table]
+    # (the time column is finite, so every nan follows a comma and no other token starts with "nan"). Rows go
+    # out in blocks, so that a long trial's text is never all in memory at once.
     with open(path, "w", encoding="utf-8", newline="\n") as f:
         f.write(",".join(["time", *columns]) + "\n")
-        if lines:
-            f.write("\n".join(lines))
-            f.write("\n")
+        for start in range(0, time.shape[0], _WRITE_BLOCK):
+            block = np.column_stack([time[start:start + _WRITE_BLOCK], values[start:start + _WRITE_BLOCK]])
+            f.write("".join(",".join(map(repr, row)).replace(",nan", ",") + "\n" for row in block.tolist()))
 
 
 # --------------------------------------------------------------------------------------------- merging
