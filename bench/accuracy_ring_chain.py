@@ -100,6 +100,23 @@ def field_from_imus(imu: str) -> np.ndarray:
     return norm * np.array([0.0, np.cos(dip), -np.sin(dip)])
 
 
+def segment_slerp(t_opt: np.ndarray, q_opt: np.ndarray, k: int) -> Slerp:
+    """Segment ``k``'s optical orientation as a function of time (slerp over its frames that exist)."""
+    good = ~np.isnan(q_opt[:, k]).any(axis=1)
+    return Slerp(t_opt[good], Rotation.from_quat(q_opt[good, k][:, [1, 2, 3, 0]]))
+
+
+def model_spec(kinds: tuple[str, ...]) -> dict:
+    """docs/models/ring_chain.toml as a dict, with only the sensors of ``kinds`` (acc, gyr, mag, marker), and
+    without the marker cluster segments when there are no markers."""
+    spec = tomllib.loads(MODEL.read_text())
+    spec["sensors"] = [s for s in spec["sensors"]
+                       if (s["type"] == "marker" and "marker" in kinds) or s["name"].rsplit("_", 1)[-1] in kinds]
+    if "marker" not in kinds:
+        spec["segments"] = [s for s in spec["segments"] if not s["name"].endswith("_cluster")]
+    return spec
+
+
 def truth_at(t: np.ndarray, t_opt: np.ndarray, q_opt: np.ndarray) -> tuple[np.ndarray, list[Rotation]]:
     """Where the truth exists at ``t`` (both neighbouring optical frames of all segments), and each segment's
     orientation there."""
@@ -110,9 +127,8 @@ def truth_at(t: np.ndarray, t_opt: np.ndarray, q_opt: np.ndarray) -> tuple[np.nd
     valid = inside & ok_opt[ic] & ok_opt[ic - 1]
     rots = []
     for k in range(5):
-        good = ~np.isnan(q_opt[:, k]).any(axis=1)
-        sl = Slerp(t_opt[good], Rotation.from_quat(q_opt[good, k][:, [1, 2, 3, 0]]))
-        rots.append(sl(np.clip(t[valid], t_opt[good][0], t_opt[good][-1])))
+        sl = segment_slerp(t_opt, q_opt, k)
+        rots.append(sl(np.clip(t[valid], sl.times[0], sl.times[-1])))
     return valid, rots
 
 
@@ -162,8 +178,7 @@ def find_time_offset(imu: str) -> None:
     for lag in np.arange(0.0, 0.0301, 0.0025):
         total = 0.0
         for k in range(5):
-            good = ~np.isnan(q[:, k]).any(axis=1)
-            sl = Slerp(t_opt[good], Rotation.from_quat(q[good, k][:, [1, 2, 3, 0]]))
+            sl = segment_slerp(t_opt, q, k)
             h = 1 / 60
             w_opt = (sl(ti[sel] + lag - h).inv() * sl(ti[sel] + lag + h)).as_rotvec() / (2 * h)
             gyr = v[sel][:, [names.index(f"seg{k + 1}_gyr_{c}") for c in "xyz"]]
@@ -176,11 +191,7 @@ def run(imu: str, sensors: str, method: str, start: float, duration: float | Non
         offset: float, overrides: dict) -> tuple[list[tuple], dict]:
     """Estimate one case; the per-joint rows and a few run facts."""
     kinds = SENSORS[sensors]
-    spec = tomllib.loads(MODEL.read_text())
-    spec["sensors"] = [s for s in spec["sensors"]
-                       if (s["type"] == "marker" and "marker" in kinds) or s["name"].rsplit("_", 1)[-1] in kinds]
-    if "marker" not in kinds:
-        spec["segments"] = [s for s in spec["segments"] if not s["name"].endswith("_cluster")]
+    spec = model_spec(kinds)
     if "mag" in kinds:
         spec["model"]["magnetic_field"] = field_from_imus(imu).tolist()
     model = load_model(spec)

@@ -7,6 +7,7 @@ bench/accuracy_ring_chain.py cuts it. No shared data is needed: the readings are
 
 from __future__ import annotations
 
+import sys
 import tomllib
 from pathlib import Path
 
@@ -21,16 +22,13 @@ from kinefuse.model.spec import SpecError
 from kinefuse.sensors import load_model
 from kinefuse.sim.simulate import SimOptions, simulate
 
-MODEL = Path(__file__).resolve().parents[1] / "docs" / "models" / "ring_chain.toml"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from accuracy_ring_chain import model_spec  # noqa: E402  (bench/: the model cut as the bench cuts it)
 
 
 def ring_chain(kinds: tuple[str, ...]):
     """The ring_chain model with only the sensors of ``kinds`` (acc, gyr, mag, marker), and no [estimation]."""
-    spec = tomllib.loads(MODEL.read_text())
-    spec["sensors"] = [s for s in spec["sensors"]
-                       if (s["type"] == "marker" and "marker" in kinds) or s["name"].rsplit("_", 1)[-1] in kinds]
-    if "marker" not in kinds:
-        spec["segments"] = [s for s in spec["segments"] if not s["name"].endswith("_cluster")]
+    spec = model_spec(kinds)
     spec.pop("estimation", None)
     return load_model(spec)
 

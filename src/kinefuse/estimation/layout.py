@@ -40,6 +40,11 @@ class ParamIndex:
         whitened parameters (prior ``N(0, I)``) to parameters, applied to rows of ``M`` (m_p x k)."""
         return self.std[:, None] * M if self.factor is None else self.factor @ M
 
+    def whiten_columns(self, H: np.ndarray) -> np.ndarray:
+        """``H L``: a Jacobian with respect to the parameters (k x m_p) made one with respect to the whitened
+        parameters."""
+        return H * self.std if self.factor is None else H @ self.factor
+
     @property
     def prior_std(self) -> np.ndarray:
         """The marginal prior std of each parameter (``std`` unless a scale prior adds to it)."""

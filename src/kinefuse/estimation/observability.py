@@ -46,8 +46,15 @@ def parameter_jacobians(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
     present = [(i, s.predict(body, kin, s.mean)) for i, s in enumerate(sensors)]
     _, Hx, Hp = stack(body, sensors, params, present, means, state, kin)
     noise = np.concatenate([s.noise for s in sensors])[:, None]
-    Hw = Hp * params.std if params.factor is None else Hp @ params.factor  # ∂r/∂(whitened parameters)
-    return Hx / noise, Hw / noise
+    return Hx / noise, params.whiten_columns(Hp) / noise
+
+
+def _left_unexplained(Hc: np.ndarray, Hw: np.ndarray) -> np.ndarray:
+    """``Hw`` less its projection onto the range of ``Hc``: the readings' change under the parameters that no
+    change of the states behind ``Hc`` can produce."""
+    U, sv, _ = np.linalg.svd(Hc, full_matrices=False)
+    U = U[:, sv > sv.max() * 1e-10] if sv.size and sv.max() > 0 else U[:, :0]
+    return Hw - U @ (U.T @ Hw)
 
 
 def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 30,
@@ -61,9 +68,7 @@ def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamInd
     for _ in range(frames):
         q, qd, qdd = _random_state(body, rng)
         Hx, Hw = parameter_jacobians(body, sensors, params, FrameState(q, qd, qdd, body.offsets))
-        U, sv, _ = np.linalg.svd(Hx, full_matrices=False)
-        U = U[:, sv > sv.max() * 1e-10] if sv.size and sv.max() > 0 else U[:, :0]
-        Hperp = Hw - U @ (U.T @ Hw)
+        Hperp = _left_unexplained(Hx, Hw)
         info += Hperp.T @ Hperp
     evals, evecs = np.linalg.eigh(info)
     null = evals <= tol * max(evals.max(), 1e-300)
@@ -114,10 +119,7 @@ def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
             Hc.append(Hx[:, :n] @ np.kron(eye, p0[i]) + Hx[:, n:2 * n] @ np.kron(eye, p1[i])
                       + Hx[:, 2 * n:] @ np.kron(eye, p2[i]))
             Hw.append(Hp)
-        Hc_all, Hw_all = np.concatenate(Hc), np.concatenate(Hw)
-        U, sv, _ = np.linalg.svd(Hc_all, full_matrices=False)
-        U = U[:, sv > sv.max() * 1e-10] if sv.size and sv.max() > 0 else U[:, :0]
-        Hperp = Hw_all - U @ (U.T @ Hw_all)
+        Hperp = _left_unexplained(np.concatenate(Hc), np.concatenate(Hw))
         info += Hperp.T @ Hperp
     top = max(float(np.linalg.eigvalsh(info).max()), 1e-300)
     evals, V = np.linalg.eigh(G.T @ info @ G)
