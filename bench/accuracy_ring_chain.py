@@ -1,7 +1,8 @@
 """Joint angles of the ring_chain mechanical chain from IMUs and/or markers, against the optical segment orientations.
 
     python bench/accuracy_ring_chain.py [--imu rigid|nonrigid] [--sensors imu|imu-mag|imu-markers|markers]
-        [--method filter|smoother] [--start S] [--duration S] [--skip S] [--time-offset S] [key=value ...]
+        [--method filter|smoother] [--start S] [--duration S] [--skip S] [--time-offset S] [--by-time]
+        [key=value ...]
 
 The model is ``docs/models/ring_chain.toml`` (priors from arm.xml only), kept to the sensors of ``--sensors``:
 ``imu`` = accelerometers + gyroscopes, ``imu-mag`` adds the magnetometers, ``imu-markers`` = accelerometers,
@@ -213,9 +214,22 @@ def run(imu: str, sensors: str, method: str, start: float, duration: float | Non
     t_opt, q = optical_orientations(start)
     valid, rots = truth_at(res.time, t_opt, q)
     late = res.time[valid] >= skip
+    rel = rots[0].inv() * rots[1]  # the spherical joint, optical
+    est = Rotation.from_rotvec(np.stack([res.value(f"seg2.{c}")[valid] for c in ("rx", "ry", "rz")], 1))
+    world_error = rots[0].apply((rel * est.inv()).as_rotvec())  # its error resolved in the world frame (z up)
     facts = {"frames": len(res.time), "wall": wall, "warnings": res.summary.get("warnings", []),
-             "events": res.summary.get("events", [])}
+             "events": res.summary.get("events", []), "time": res.time[valid], "ball_world_error": world_error}
     return joint_errors(res, valid, rots, late), facts
+
+
+def print_by_time(t: np.ndarray, error: np.ndarray, width: float = 3.0) -> None:
+    """The spherical joint's error per ``width`` seconds: RMS about the world's x, y and z (vertical) axes."""
+    print(f"  spherical joint error by time (deg RMS about world x, y, z; z vertical), {width:g} s bins:")
+    for b in np.arange(0.0, t[-1], width):
+        s = (t >= b) & (t < b + width)
+        if s.any():
+            x, y, z = np.degrees(np.sqrt(np.mean(error[s] ** 2, axis=0)))
+            print(f"    {b:5.1f}-{b + width:5.1f} s  {x:6.2f} {y:6.2f} {z:6.2f}")
 
 
 def main() -> None:
@@ -228,6 +242,7 @@ def main() -> None:
     ap.add_argument("--skip", type=float, default=5.0, help="seconds left out of the statistics (calibration)")
     ap.add_argument("--time-offset", type=float, default=0.015, help="s added to the IMU times")
     ap.add_argument("--find-time-offset", action="store_true")
+    ap.add_argument("--by-time", action="store_true", help="also print the spherical joint's error per 3 s")
     ap.add_argument("overrides", nargs="*", help="estimation options, key=value")
     a = ap.parse_args()
     if not DATA.exists():
@@ -244,6 +259,8 @@ def main() -> None:
         print(f"  {seg:6s} {rmse:9.2f} {ratio:8.2f} {std:8.2f} {geo:13.2f}")
     for w in facts["warnings"]:
         print("  warning:", w)
+    if a.by_time:
+        print_by_time(facts["time"], facts["ball_world_error"])
 
 
 if __name__ == "__main__":

@@ -97,6 +97,37 @@ def test_windows_release_what_inertial_sensors_determine_through_time():
     np.testing.assert_allclose(B.T @ B, np.eye(len(names)), atol=1e-9)
 
 
+def test_bias_releases_only_the_gyroscope_biases():
+    model = ring_chain(("acc", "gyr"))
+    params = _params(model)
+    names = list(params.names)
+    frame = build_layout(model.body, model.sensors, EstimationOptions(observability="frame"))
+    window = build_layout(model.body, model.sensors, EstimationOptions(observability="window"))
+    bias = build_layout(model.body, model.sensors, EstimationOptions(observability="bias"))
+
+    def unit(name):
+        v = np.zeros(len(names))
+        v[names.index(name)] = 1.0
+        return v
+
+    # the biases of the gyroscopes on the free base and the spherical joint's segment are held per frame and
+    # released; the window releases part of IMU 1's rotation too, "bias" keeps it held
+    for k in (1, 2):
+        for c in "xyz":
+            assert _in_span(frame.G, unit(f"imu{k}_gyr.bias.{c}")) > 0.999
+            assert _in_span(bias.G, unit(f"imu{k}_gyr.bias.{c}")) < 1e-6
+    assert _in_span(window.G, unit("imu1_acc.rotation.x")) < 0.9
+    assert _in_span(bias.G, unit("imu1_acc.rotation.x")) > 0.999
+    assert bias.G.shape[1] == frame.G.shape[1] - 6
+    # what is released lies in the span of the gyroscope biases, and the bases stay orthonormal and complementary
+    E = np.stack([unit(n) for n in names if "_gyr.bias." in n], 1)
+    released = frame.G @ (frame.G.T @ bias.N)
+    Q, _ = np.linalg.qr(E)
+    assert np.linalg.norm(released - Q @ (Q.T @ released)) < 1e-8
+    B = np.concatenate([bias.N, bias.G], 1)
+    np.testing.assert_allclose(B.T @ B, np.eye(len(names)), atol=1e-9)
+
+
 def test_windows_change_nothing_without_rate_sensors():
     model = ring_chain(("marker",))
     params = _params(model)
@@ -107,20 +138,23 @@ def test_windows_change_nothing_without_rate_sensors():
 
 def test_observability_option():
     model = ring_chain(("acc", "gyr"))
-    frame = build_layout(model.body, model.sensors, EstimationOptions())
+    frame = build_layout(model.body, model.sensors, EstimationOptions(observability="frame"))
+    default = build_layout(model.body, model.sensors, EstimationOptions())
     window = build_layout(model.body, model.sensors, EstimationOptions(observability="window"))
-    assert window.G.shape[1] < frame.G.shape[1]
+    assert window.G.shape[1] < default.G.shape[1] < frame.G.shape[1]
     assert parse_options({"observability": "window"}).observability == "window"
-    with pytest.raises(SpecError, match="observability: must be frame or window"):
+    assert parse_options({"observability": "bias"}).observability == "bias"
+    with pytest.raises(SpecError, match="observability: must be frame, bias or window"):
         parse_options({"observability": "windows"}, "cfg.toml")
 
 
 def test_imu_only_error_bars_are_honest_or_conservative():
     """IMU-only, simulated white-jerk movement of the chain with miscalibrated IMUs (drawn from the priors),
-    10 s at 40 Hz, the filter with the default observability. Over the second half, error / std measured
-    (seed 1, 2026-12-14): joints 0.19-1.72 (the play's rz the largest), base 0.17-0.71, parameters RMS 1.52
-    (max 6.7). With ``observability = "window"``: joints 0.28-2.8, base position up to 3.6, parameters RMS 2.36
-    (max 8.9): overconfident, which is why it is not the default."""
+    10 s at 40 Hz, the filter with the default observability (``bias``). Over the second half, error / std
+    measured (seed 1, 2026-12-14): joints 0.14-1.68 (the play's rz the largest), base 0.29-1.24, parameters RMS
+    1.48 (max 6.65); the released gyroscope biases pooled 1.12 (seeds 2, 3: 1.41, 0.95). With ``frame``: joints
+    0.19-1.72, base 0.17-0.71, parameters RMS 1.52 (max 6.7). With ``window``: joints 0.28-2.8, base position up
+    to 3.6, parameters RMS 2.36 (max 8.9): overconfident, which is why it is not the default."""
     model = ring_chain(("acc", "gyr"))
     sim = simulate(model, SimOptions(duration=10.0, rate=40.0, seed=1, motion="random"))
     res = estimate(model, sim.recording)
@@ -163,9 +197,10 @@ def fullbody_imus():
 def test_fullbody_from_imus_alone_has_honest_error_bars():
     """Issue 6 item 6: fullbody (38 coordinates) from 15 accelerometers and 15 gyroscopes, 222 calibration
     parameters drawn from their priors, white-jerk movement, 10 s at 50 Hz, the filter. Over the second half,
-    error / std measured (seed 1, 2026-12-14): coordinates 0.19-2.24 (RMS over them 0.9; the pelvis position
-    drifts hundreds of metres, as double-integrated accelerations do, and says so), rates 0.27-1.96,
-    accelerations 0.64-1.85, parameters RMS 0.92 (max 2.82)."""
+    error / std measured (seed 1, 2026-12-14, observability ``bias``): coordinates 0.21-2.24 (RMS over them
+    0.89; the pelvis position drifts hundreds of metres, as double-integrated accelerations do, and says so),
+    rates 0.42-1.34, accelerations 0.61-1.53, parameters RMS 0.89 (max 2.82). With ``frame``: coordinates
+    0.19-2.24, rates 0.27-1.96, accelerations 0.64-1.85, parameters RMS 0.92."""
     model = fullbody_imus()
     sim = simulate(model, SimOptions(duration=10.0, rate=50.0, seed=1, motion="random"))
     res = estimate(model, sim.recording)

@@ -27,7 +27,7 @@ def _rows(sensors: str, **overrides):
 
 
 def test_imus_and_markers():
-    # measured: hinges 0.60-0.79 deg, the spherical joint 2.11 deg; error / std 0.55-2.09
+    # measured: hinges 0.60-0.79 deg, the spherical joint 2.16 deg; error / std 0.56-2.09
     rows, facts = _rows("imu-markers")
     assert facts["frames"] > 1300  # 40 Hz and 30 Hz readings on one timeline: most instants are one stream's
     for seg in ("seg3", "seg4", "seg5"):
@@ -38,9 +38,12 @@ def test_imus_and_markers():
 
 
 def test_imus_alone():
-    # measured: hinges 1.35-1.59 deg; the spherical joint 13.4 deg with a std of 34 deg: its heading about the
-    # vertical is seen only through the accelerometers' lever arms, and its error bar says so
+    # measured: hinges 1.23-2.06 deg; the spherical joint 4.39 deg with a std of 34 deg: its heading about the
+    # vertical is seen only through the accelerometers' lever arms, and its error bar says so. With
+    # observability = "frame" (the gyroscope biases of the base and of seg2 held at 0; they are 5-10 mrad/s) the
+    # spherical joint was 13.4 deg, its heading drifting with the biases
     rows, _ = _rows("imu")
     for seg in ("seg3", "seg4", "seg5"):
         assert rows[seg][0] < 2.5, rows
+    assert rows["seg2"][0] < 6.0, rows
     assert rows["seg2"][2] > rows["seg2"][0]

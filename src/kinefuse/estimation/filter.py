@@ -30,8 +30,8 @@ from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
 from .assemble import stack
 from .layout import StateLayout, build_params
-from .observability import (coordinate_rank, describe, readable_combinations, release_by_dynamics,
-                            unobservable_basis)
+from .observability import (coordinate_rank, describe, gyroscope_bias_directions, readable_combinations,
+                            release_by_dynamics, unobservable_basis)
 from .options import EstimationOptions
 from .reparam import reparameterise, rotation_blocks
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
@@ -80,8 +80,9 @@ class FrameTrace:
 def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions) -> StateLayout:
     params = build_params(body, sensors, options.calibration, options.offset_drift, options.sensor_drift)
     N, G, desc = unobservable_basis(body, sensors, params)
-    if options.observability == "window":
-        N2, G2 = release_by_dynamics(body, sensors, params, N, G)
+    if options.observability in ("window", "bias"):
+        within = gyroscope_bias_directions(sensors, params) if options.observability == "bias" else None
+        N2, G2 = release_by_dynamics(body, sensors, params, N, G, within=within)
         if G2.shape[1] < G.shape[1]:
             N, G, desc = N2, G2, [describe(params, c) for c in readable_combinations(G2)]
     rank = coordinate_rank(body, sensors, params)

@@ -87,7 +87,7 @@ def _poly(tau: np.ndarray, degree: int, half: float) -> tuple[np.ndarray, np.nda
 
 def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, N: np.ndarray, G: np.ndarray,
                         windows: int = 12, frames: int = 9, span: float = 0.4, degree: int = 5, seed: int = 2,
-                        tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+                        tol: float = 1e-6, within: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Release the combinations of ``G`` that inertial sensors determine through time.
 
     :func:`unobservable_basis` lets every frame's ``θ, θ', θ''`` move independently. For markers that is exact
@@ -98,9 +98,19 @@ def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
     absorb a parameter is a polynomial of ``degree`` in time per coordinate, with its derivatives; the
     combinations of ``G`` whose information so stacked exceeds ``tol`` times the largest are moved to ``N``.
     A combination absorbed exactly (no coordinate change, or a constant one) stays in ``G``. Models without
-    rate-dependent sensors are returned unchanged."""
+    rate-dependent sensors are returned unchanged.
+
+    ``within`` (whitened directions, ``m_p x k``): only the combinations of ``G`` that lie in their span may be
+    released (e.g. :func:`gyroscope_bias_directions`); the rest of ``G`` stays held."""
     if G.shape[1] == 0 or not any({"qd", "qdd"} & set(s.blocks) for s in sensors):
         return N, G
+    if within is not None and within.shape[1] == 0:
+        return N, G
+    G_rest = G[:, :0]
+    if within is not None:
+        G, G_rest = _split_along(G, within)
+        if G.shape[1] == 0:
+            return N, G_rest
     n, m_p = body.ncoords, len(params.names)
     rng = np.random.default_rng(seed)
     half = span / 2
@@ -124,7 +134,32 @@ def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
     top = max(float(np.linalg.eigvalsh(info).max()), 1e-300)
     evals, V = np.linalg.eigh(G.T @ info @ G)
     free = evals > tol * top
-    return np.concatenate([N, G @ V[:, free]], 1), G @ V[:, ~free]
+    return np.concatenate([N, G @ V[:, free]], 1), np.concatenate([G @ V[:, ~free], G_rest], 1)
+
+
+def _split_along(G: np.ndarray, E: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """``(G_in, G_out)``: orthonormal bases of span(G) ∩ span(E) and of its complement within span(G) (the
+    principal directions of G at angle zero to span(E), and the others)."""
+    Q, _ = np.linalg.qr(E)
+    U, sv, _ = np.linalg.svd(G.T @ Q, full_matrices=True)
+    inside = np.zeros(G.shape[1], bool)
+    inside[: sv.size] = sv > 1.0 - tol
+    B = G @ U
+    return B[:, inside], B[:, ~inside]
+
+
+def gyroscope_bias_directions(sensors: tuple[Sensor, ...], params: ParamIndex) -> np.ndarray:
+    """The whitened directions (``m_p x k``) that move one estimated gyroscope bias component and nothing else."""
+    cols = []
+    for i, own, pidx in params.sensor_slices:
+        if sensors[i].kind != "gyro":
+            continue
+        for j, k in zip(own, pidx):
+            if sensors[i].param_names[j].startswith("bias."):
+                e = np.zeros(len(params.names))
+                e[k] = 1.0
+                cols.append(np.linalg.solve(params.factor, e) if params.factor is not None else e / params.std[k])
+    return np.stack(cols, 1) if cols else np.zeros((len(params.names), 0))
 
 
 def coordinate_rank(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 5, seed: int = 1,

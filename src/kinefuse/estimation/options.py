@@ -13,6 +13,7 @@ from ..model.spec import SpecError, _Where, number
 
 Calibration = Literal["all", "sensors", "off"]
 InformationPoint = Literal["prediction", "optimum"]
+OBSERVABILITY = ("frame", "bias", "window")
 
 
 @dataclass(frozen=True)
@@ -57,13 +58,16 @@ class EstimationOptions:
     """hold the parameter combinations no data can determine at their prior (see
     ``kinefuse.estimation.observability``); False estimates them like the rest, as a literal transcription of
     the paper would (kept for comparison: the filter then drifts and grows overconfident along them)"""
-    observability: str = "frame"
+    observability: str = "bias"
     """how the combinations to hold are found: ``frame`` lets every frame's coordinates, rates and accelerations
     move independently (exact for markers and pose sensors; for gyroscopes and accelerometers it also holds
     combinations that are determined only through time, such as a gyroscope's bias); ``window`` then releases
     those that a few frames determine when rates must be the derivatives of the coordinates
-    (:func:`~kinefuse.estimation.observability.release_by_dynamics`). ``window`` is more accurate on the real
-    ring_chain IMUs but overconfident on simulated IMU-only data (docs/imu.md); ``frame`` is the default"""
+    (:func:`~kinefuse.estimation.observability.release_by_dynamics`); ``bias`` (the default) releases, of
+    those, only the gyroscope biases. A constant gyroscope bias turns the orientation steadily, which gravity
+    and the joints reveal; the other releases of ``window`` are absorbed by smooth motion to within a
+    polynomial's accuracy, and the filter grows overconfident along them (docs/imu.md). Without gyroscopes the
+    three are the same"""
     calibration: Calibration = "all"
     """which parameters are estimated: every one with a nonzero prior std (``all``), the sensors' only
     (``sensors``), or none (``off``: all held at their prior means)"""
@@ -73,8 +77,8 @@ class EstimationOptions:
             raise SpecError(f"estimation option information_at: must be prediction or optimum, got {self.information_at!r}")
         if self.calibration not in ("all", "sensors", "off"):
             raise SpecError(f"estimation option calibration: must be all, sensors or off, got {self.calibration!r}")
-        if self.observability not in ("frame", "window"):
-            raise SpecError(f"estimation option observability: must be frame or window, got {self.observability!r}")
+        if self.observability not in OBSERVABILITY:
+            raise SpecError(f"estimation option observability: must be frame, bias or window, got {self.observability!r}")
 
 
 _INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes"}
@@ -98,8 +102,8 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
                 raise w.err(key, f"must be true or false, got {value!r}")
             values[key] = value
         elif key == "observability":
-            if value not in ("frame", "window"):
-                raise w.err(key, f"must be frame or window, got {value!r}")
+            if value not in OBSERVABILITY:
+                raise w.err(key, f"must be frame, bias or window, got {value!r}")
             values[key] = value
         elif key == "calibration":
             if value not in ("all", "sensors", "off"):
