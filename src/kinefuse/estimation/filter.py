@@ -53,7 +53,8 @@ class FilterOutput:
     status: tuple[str, ...]  # (T,) Status name per frame
     nis: np.ndarray  # (T,) normalised innovation squared at the prediction
     dof: np.ndarray  # (T,) number of residual components in the frame
-    residual_sq: dict[str, float]  # sensor -> sum of squared residuals at the estimate (reading units;
+    residual_sq: dict[str, float]  # sensor -> sum of squared residuals at the estimate (reading units; with
+    # information_at = "prediction" those of the last step linearised, see map_update's linearise_last_step;
     # a pose's rotation residuals under '<sensor>.rotation')
     residual_count: dict[str, int]  # sensor -> number of residual components
     innovation_sq: dict[str, float]  # sensor -> sum of r̃² / S_ii (normalised innovations)
@@ -274,9 +275,10 @@ def run_filter(
                 # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
                 all_rejected = all_rejected + 1 if frame.m <= m_all / 2 else 0
             X_lin = X  # where the posterior information is evaluated (the prediction, by default)
+            at_prediction = options.information_at == "prediction" and not reinit
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
-                                 covariance_at_prediction=options.information_at == "prediction" and not reinit)
+                                 covariance_at_prediction=at_prediction, linearise_last_step=at_prediction)
                 ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
             except np.linalg.LinAlgError:
                 res, ok = None, False

@@ -11,7 +11,8 @@ on the prior term, ``((1 + λ) P̃⁻¹ + Hᵀ V⁻¹ H) δ = −P̃⁻¹ (X −
 ``X − X̃ = P̃ y`` the step needs no inverse of ``P̃`` (whose eigenvalues span many decades) and only
 ``m x m`` solves (``m`` residuals). The posterior is ``P = P̃ − B ᵀ B`` with ``B = L_S⁻¹ H P̃`` and
 ``L_S L_Sᵀ = H P̃ Hᵀ + V`` (Woodbury: the same matrix as eq. 14). :func:`information_update` is the plain
-information form, kept as the reference the tests compare against.
+information form, kept as the reference the tests compare against. With the posterior at the prediction, the
+evaluation that would only confirm a step already below the tolerance can be skipped (``linearise_last_step``).
 """
 
 from __future__ import annotations
@@ -60,10 +61,25 @@ def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
+    linearise_last_step: bool = False,
 ) -> UpdateResult:
     """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item. ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
-    ``EstimationOptions.information_at``)."""
+    ``EstimationOptions.information_at``).
+
+    ``linearise_last_step`` (only with ``covariance_at_prediction``, whose posterior needs no Jacobian at the
+    optimum): a proposed step already below ``step_tolerance`` is taken without evaluating ``measure`` at its
+    end, as long as no step of this update has been rejected. Its residuals and cost are those of the
+    linearisation, ``r − H δ`` (whitened), which the LM step never makes worse than the current cost; they
+    differ from the evaluated ones by second-order terms in a step under ``step_tolerance`` prior stds. The
+    step itself, and so ``X`` and ``P``, are those that the confirming evaluation would have accepted; only if
+    it would have rejected the step (a cost rise beyond the linearisation's reach) do the answers differ, by
+    less than the tolerance. ``iterations`` counts the steps proposed either way; ``measure`` is then called
+    ``iterations`` times (with ``initial``, ``iterations − 1``) instead of once more; the log entry of the
+    linearised step has ``"measured": False``. ``r`` and ``cost`` of the result are the linearised ones."""
+    if linearise_last_step and not covariance_at_prediction:
+        raise ValueError("linearise_last_step needs covariance_at_prediction (the posterior at the optimum needs "
+                         "the Jacobian there)")
     r, H = measure(X_pred) if initial is None else initial[:2]
     if r.size == 0:
         return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
@@ -82,6 +98,7 @@ def map_update(
     log: list[dict] = []
     it = 0
     fresh = True  # HP and the factor belong to the current H
+    rejected = False  # a step of this update has been rejected: every later step is evaluated
     while it < max_iterations:
         it += 1
         g = -y + H.T @ r
@@ -99,15 +116,21 @@ def map_update(
         dy = (g - H.T @ t) / a
         dx = P_pred @ dy
         x_new, y_new = x + dx, y + dy
-        r_new, H_new = measure(x_new)
-        cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
         step = float(np.sqrt(max(dy @ dx, 0.0)))
+        measured = True
+        if linearise_last_step and step < step_tolerance and not rejected:
+            r_new, H_new = r - H @ dx, H  # the linearisation at x (H_new is not used again: the loop ends)
+            cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
+            measured = not cost_new <= cost + COST_ROUNDING * max(cost, 1.0)  # (rounding only: evaluate then)
+        if measured:
+            r_new, H_new = measure(x_new)
+            cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
         # accept a step whose cost change is within the rounding of E itself: near the optimum the true
         # decrease falls below it and a strict test would reject every step (and stall short of it)
         accept = cost_new <= cost + COST_ROUNDING * max(cost, 1.0)
         if keep_log:
             log.append({"iteration": it, "lambda": lam, "cost": cost, "candidate_cost": cost_new, "step": step,
-                        "accepted": accept})
+                        "accepted": accept, "measured": measured})
         if accept:
             x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
             fresh = False
@@ -118,6 +141,7 @@ def map_update(
         else:
             lam *= 10
             fresh = True
+            rejected = True
             if lam > 1e8:
                 status = Status.STALLED
                 break

@@ -1,0 +1,120 @@
+"""``map_update(..., linearise_last_step=True)``: a converged step taken without the evaluation that confirms it.
+
+With the posterior at the prediction (``information_at = "prediction"``, the default) the last ``measure`` of a
+frame serves only the acceptance test of a step already below ``step_tolerance``; skipping it must leave the
+estimate and its covariance as they were (the step is the same; the test would have accepted it), save one
+evaluation per converged update, and report the linearised residuals ``r − H δ`` and cost (exact on a linear
+model). Expected values come from the same update with the evaluation done, or from the linear model itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinefuse.estimation import filter as kf_filter
+from kinefuse.estimation.filter import _Frame, run_filter
+from kinefuse.estimation.update import Status, map_update
+from kinefuse.sensors import load_model
+from kinefuse.sim.simulate import SimOptions, simulate
+
+from test_estimation_algebra import Arm, Linear, cost
+
+
+def counted(measure):
+    calls = [0]
+
+    def wrapped(X):
+        calls[0] += 1
+        return measure(X)
+
+    return wrapped, calls
+
+
+def both(prob, x0, **kw):
+    full_m, full_n = counted(prob.measure)
+    lin_m, lin_n = counted(prob.measure)
+    full = map_update(x0, prob.P, full_m, covariance_at_prediction=True, keep_log=True, **kw)
+    lin = map_update(x0, prob.P, lin_m, covariance_at_prediction=True, keep_log=True, linearise_last_step=True,
+                     **kw)
+    return full, full_n[0], lin, lin_n[0]
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("shift", [1.0, 0.3, 0.05])
+def test_same_answer_one_evaluation_fewer_nonlinear(seed, shift):
+    """The nonlinear two-link arm, from a radian off down to a few hundredths: the same X, P, status and
+    iterations; one ``measure`` fewer whenever it converged with no step rejected, none fewer otherwise."""
+    prob = Arm(seed)
+    x_true = np.array([0.3, 1.2, 0.30, 0.25, 0.0, 0.0])
+    x0 = x_true + shift * np.array([1.0, -0.8, 0.02, -0.02, 0.01, 0.01])
+    prob.x0 = x0  # (cost() measures the prior term from prob.x0)
+    full, n_full, lin, n_lin = both(prob, x0, max_iterations=20, step_tolerance=0.1)
+    np.testing.assert_allclose(lin.X, full.X, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(lin.P, full.P, rtol=1e-13, atol=1e-18)
+    assert lin.status is full.status and lin.iterations == full.iterations
+    assert lin.nis == full.nis and np.array_equal(lin.innovation, full.innovation)
+    skipped = full.status is Status.CONVERGED and all(e["accepted"] for e in full.log)
+    assert n_lin == n_full - (1 if skipped else 0)
+    assert n_full == full.iterations + 1
+    assert [e["measured"] for e in lin.log] == [True] * (lin.iterations - skipped) + [False] * skipped
+    # the reported cost: eq. 13 at X with the residuals linearised over the last step (< 0.1 prior stds)
+    assert lin.cost == pytest.approx(cost(prob, lin.X), rel=1e-2)
+    r_true, _ = prob.measure(lin.X)
+    assert np.max(np.abs(lin.r - r_true)) < 1e-2 * np.max(np.abs(r_true))
+
+
+def test_linear_model_the_linearisation_is_exact():
+    """On ``z = C x + v`` the linearised residuals and cost are those evaluated at the estimate."""
+    for seed in range(4):
+        prob = Linear(seed, -6.0)
+        full, n_full, lin, n_lin = both(prob, prob.x0, max_iterations=50, step_tolerance=0.1)
+        assert lin.status is Status.CONVERGED and n_lin == n_full - 1
+        np.testing.assert_array_equal(lin.X, full.X)
+        np.testing.assert_array_equal(lin.P, full.P)
+        r_true, _ = prob.measure(lin.X)
+        np.testing.assert_allclose(lin.r, r_true, rtol=0, atol=1e-12 * np.max(np.abs(r_true)))
+        assert lin.cost == pytest.approx(full.cost, rel=1e-12)
+
+
+def test_after_a_rejection_every_step_is_evaluated():
+    prob = Arm(3)  # from this start LM rejects its first steps
+    _, _, lin, _ = both(prob, prob.x0, max_iterations=300, step_tolerance=0.1, lambda0=1e-6)
+    first = next(k for k, e in enumerate(lin.log) if not e["accepted"])
+    assert all(e["measured"] for e in lin.log[first:])
+
+
+def test_needs_the_posterior_at_the_prediction():
+    prob = Linear(0, -6.0)
+    with pytest.raises(ValueError, match="covariance_at_prediction"):
+        map_update(prob.x0, prob.P, prob.measure, linearise_last_step=True)
+
+
+def test_filter_same_estimates_fewer_evaluations(monkeypatch):
+    """The filter on simulated arm7 data (calibration on, outliers gated): estimates and stds as with every
+    step evaluated, residual statistics to second order, and fewer ``measure`` calls."""
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=1.5, rate=100.0, seed=3))
+    rec = sim.recording
+    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
+    calls = [0]
+    measure = _Frame.measure
+
+    def counting(self, X):
+        calls[0] += 1
+        return measure(self, X)
+
+    monkeypatch.setattr(_Frame, "measure", counting)
+    lin = run_filter(model.body, model.sensors, rec.time, readings)
+    n_lin, calls[0] = calls[0], 0
+    update = kf_filter.map_update
+    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "linearise_last_step": False}))
+    full = run_filter(model.body, model.sensors, rec.time, readings)
+    n_full = calls[0]
+    np.testing.assert_allclose(lin.mean, full.mean, rtol=0, atol=1e-9 * np.max(full.std))
+    np.testing.assert_allclose(lin.std, full.std, rtol=1e-9)
+    assert np.array_equal(lin.iterations, full.iterations) and lin.status == full.status
+    T = len(rec.time)
+    assert n_full - n_lin >= 0.9 * T, (n_full, n_lin, T)  # about one evaluation per frame fewer
+    for key, v in full.residual_sq.items():
+        assert lin.residual_sq[key] == pytest.approx(v, rel=1e-3)
