@@ -4,8 +4,8 @@ forward kinematics that sums the per-segment terms down the tree.
 
 Checked: on OpenSim's gait2354, Rajagopal (coupled knee: polynomial rotations, multiplier-of-spline translations)
 and arm26 models, on the built-in arm7 and fullbody bodies and on custom joints with constant turns (before and
-between driven axes) and shifts, a composite (coupler) function, a translation-only joint and an axis that is not
-a unit vector, the forward kinematics through the plan equals the joint-by-joint reference
+between driven axes) and shifts, a composite (coupler) function, a translation-only joint, the exponential-map joints (ball, free,
+axis2: batched) and an axis that is not a unit vector, the forward kinematics through the plan equals the joint-by-joint reference
 (``USE_JOINT_PLAN = False``: ``Joint.jet``) to 1e-12 at random coordinates, rates and accelerations: rotations,
 positions, velocities, accelerations, angular velocities and accelerations, and every Jacobian column with its two
 time derivatives, one frame and many; the joints' local quantities equal ``Joint.jet``'s; OpenSim's joints are all
@@ -142,10 +142,11 @@ def test_every_opensim_joint_is_planned(name):
     assert planned == {k for k, s in enumerate(body.segments) if s.joint.type != "fixed"}
 
 
-def test_constant_axes_fold_into_one_fixed_turn_and_the_odd_joints_stay_general():
+def test_constant_axes_fold_into_one_fixed_turn_and_the_exp_map_joints_are_batched():
     body = parse_spec(SPEC).body
     p = plan_of(body)
-    assert [body.segments[k].joint.type for k in p.general] == ["free", "ball", "axis2"]
+    assert p.general == ()
+    assert [body.segments[k].joint.type for k in p.ex_segs] == ["free", "ball", "axis2"]
     rows = p.segs.tolist()
     assert body.segment_index("toe") in rows  # the hinge's axis was normalised by the spec
     for name in ("thigh", "shank"):  # a constant turn between or before two driven ones: 2 slots and a tail

@@ -25,9 +25,13 @@ slot (vectorised across the joints):
 The 0/1 matrix products would spread a NaN or an infinity to every joint (``0 * nan``); the forward
 kinematics sends such input to the general path.
 
-Joints of the other types (``ball``, ``free``, ``axis2``, and axes that are not unit vectors) are evaluated by
-:meth:`.joints.Joint.jet` as before; so is every joint with :func:`local_jets` ``general=True`` (the reference
-that the tests compare the plan with). The results agree to rounding (the order of the floating-point
+The exponential-map joints (``ball``, ``free``'s rotation, ``axis2``: ``exp(r)`` with ``r = (0, q1, q2)``) are
+evaluated together too: their rotation vectors gathered into one ``(..., B, 3)`` array, the rotations and the
+left Jacobian with its two time derivatives computed batched (``S = Jl(r)``, the columns that the joint's
+coordinates drive).
+Joints of the other types (axes that are not unit vectors) are evaluated by :meth:`.joints.Joint.jet` as before;
+so is every joint with :func:`local_jets` ``general=True`` (the reference that the tests compare the plan
+with). The results agree to rounding (the order of the floating-point
 operations differs: about 1e-16).
 
 The motion axes are returned as rows per coordinate (``S.T``): ``Srows[c]`` is the joint-frame axis of
@@ -81,6 +85,12 @@ class JointPlan:
     tr_to_seg: np.ndarray  # (mt, ntr) 0/1
     tr_to_coord: np.ndarray  # (n, ntr) 0/1
     free: tuple[tuple[int, int], ...]  # (segment, first coordinate) of each free joint
+    # exponential-map joints (ball, free, axis2), batched
+    ex_segs: np.ndarray  # (B,) their segments
+    ex_index: np.ndarray  # (B, 3) the coordinates of each rotation vector's components (n: a zero component)
+    ex_coord: np.ndarray  # (E,) coordinates driven by these rotations ...
+    ex_joint: np.ndarray  # (E,) ... the joint (0..B-1) of each
+    ex_comp: np.ndarray  # (E,) ... and the rotation-vector component (the column of Jl) it drives
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,10 +144,19 @@ def plan(body) -> JointPlan:
     """Resolve ``body``'s joints for :func:`local_jets` (cached on the body: :func:`plan_of`)."""
     n = body.ncoords
     rows, general = [], []
+    ex_segs, ex_index, ex_drive = [], [], []  # exponential-map joints: segment, components, (coord, joint, comp)
     for k, seg in enumerate(body.segments):
-        if seg.joint.type == "fixed":
+        joint = seg.joint
+        if joint.type == "fixed":
             continue
-        r = _rotation_slots(seg.joint, body.coord_start[k])
+        if joint.type in ("ball", "free", "axis2") and (joint.type == "free" or not joint.has_translation):
+            c = body.coord_start[k] + (3 if joint.type == "free" else 0)
+            comps = [n, c, c + 1] if joint.type == "axis2" else [c, c + 1, c + 2]
+            ex_drive += [(cc, len(ex_segs), i) for i, cc in enumerate(comps) if cc < n]
+            ex_segs.append(k)
+            ex_index.append(comps)
+            continue
+        r = _rotation_slots(joint, body.coord_start[k])
         if r is None:
             general.append(k)
         else:
@@ -207,7 +226,11 @@ def plan(body) -> JointPlan:
         tr_segs=np.array(tr_segs, dtype=np.intp), tr_const=np.array(tr_const).reshape(mt, 3),
         tr_coord=np.array([d[1] for d in drives], dtype=np.intp),
         tr_axis=np.array([d[2] for d in drives]).reshape(ntr, 3), tr_slope=tr_slope, tr_intercept=tr_intercept,
-        tr_nonlinear=tuple(tr_nonlinear), tr_to_seg=tr_to_seg, tr_to_coord=tr_to_coord, free=tuple(free))
+        tr_nonlinear=tuple(tr_nonlinear), tr_to_seg=tr_to_seg, tr_to_coord=tr_to_coord, free=tuple(free),
+        ex_segs=np.array(ex_segs, dtype=np.intp), ex_index=np.array(ex_index, dtype=np.intp).reshape(-1, 3),
+        ex_coord=np.array([d[0] for d in ex_drive], dtype=np.intp),
+        ex_joint=np.array([d[1] for d in ex_drive], dtype=np.intp),
+        ex_comp=np.array([d[2] for d in ex_drive], dtype=np.intp))
     for v in vars(out).values():
         if isinstance(v, np.ndarray):
             v.setflags(write=False)
@@ -302,6 +325,8 @@ def local_jets(body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, columns: bo
             _rotations(p, q, qd, qdd, J, wv, None if rows is None else rows[..., :3, :, :])
         if len(p.tr_segs):
             _translations(p, q, qd, qdd, tv, None if rows is None else rows[..., 3:, :, :])
+        if len(p.ex_segs):
+            _exp_map(p, q, qd, qdd, J, wv, None if rows is None else rows[..., :3, :, :])
     for k in todo:
         joint = body.segments[k].joint
         sl = body.coord_slice(k)
@@ -379,6 +404,20 @@ def _rotations(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
             parts = [c1 * s, (f2 * xd)[..., None] * s + c1 * sd,
                      (f3 * xd * xd + f2 * xdd)[..., None] * s + (2 * f2 * xd)[..., None] * sd + c1 * sdd]
         rows += p.scatter @ stack(parts, -3)
+
+
+def _exp_map(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
+    """The exponential-map joints, batched: ``J = exp(r)``, ``S = Jl(r)`` (with ``S'``, ``S''``), ``ω = S r'``,
+    ``α = S r'' + S' r'``; ``rows``: ``(..., 3, n, 3)``, S, S', S'' rows to set, or None."""
+    pad = lambda x: np.concatenate([x, np.zeros(x.shape[:-1] + (1,))], -1)[..., p.ex_index]  # noqa: E731
+    r, rd, rdd = pad(q), pad(qd), pad(qdd)  # (..., B, 3)
+    J_out[..., p.ex_segs, :, :] = rot.exp(r)
+    S0, S1, S2 = rot.left_jacobian_jet(r, rd, rdd)
+    wv_out[..., 0, p.ex_segs, :] = mv(S0, rd)
+    wv_out[..., 1, p.ex_segs, :] = mv(S0, rdd) + mv(S1, rd)
+    if rows is not None:
+        for i, Sx in enumerate((S0, S1, S2)):  # row c of S.T: column p.ex_comp of the joint's Jl
+            rows[..., i, p.ex_coord, :] = np.swapaxes(Sx, -1, -2)[..., p.ex_joint, p.ex_comp, :]
 
 
 def _translations(p: JointPlan, q, qd, qdd, tv_out, rows) -> None:
