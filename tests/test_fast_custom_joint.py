@@ -231,3 +231,16 @@ def test_derivatives_are_the_function_orders(f):
     arr = np.array(xs)
     for o, v in enumerate(f.derivatives(arr)):
         np.testing.assert_array_equal(np.broadcast_to(v, arr.shape), f(arr, o))
+
+
+def test_rodrigues_coefficients_in_one_pass_equal_abc():
+    """``rotations._abc_jet`` (all nine coefficients of the exp-map joints in one Horner pass) gives exactly
+    ``_abc``'s values, in the series range, beyond it and at its edge."""
+    from kinefuse.model import rotations as rot
+    rng = np.random.default_rng(3)
+    s = np.concatenate([rng.uniform(0, 1, 40) ** 4, rng.uniform(0, 40, 40), [0.0, 1.0, np.nextafter(1.0, 0), 1e-30]])
+    for ss in (s, s[s < 1], s[s >= 1], s.reshape(4, -1)):
+        table = rot._abc_jet(ss)
+        for d in range(3):
+            for c, ref in enumerate(rot._abc(ss, d)):
+                np.testing.assert_array_equal(table[d, c], ref)

@@ -411,8 +411,7 @@ def _exp_map(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
     ``α = S r'' + S' r'``; ``rows``: ``(..., 3, n, 3)``, S, S', S'' rows to set, or None."""
     pad = lambda x: np.concatenate([x, np.zeros(x.shape[:-1] + (1,))], -1)[..., p.ex_index]  # noqa: E731
     r, rd, rdd = pad(q), pad(qd), pad(qdd)  # (..., B, 3)
-    J_out[..., p.ex_segs, :, :] = rot.exp(r)
-    S0, S1, S2 = rot.left_jacobian_jet(r, rd, rdd)
+    J_out[..., p.ex_segs, :, :], S0, S1, S2 = rot.exp_left_jacobian_jet(r, rd, rdd)
     wv_out[..., 0, p.ex_segs, :] = mv(S0, rd)
     wv_out[..., 1, p.ex_segs, :] = mv(S0, rdd) + mv(S1, rd)
     if rows is not None:

@@ -174,6 +174,45 @@ def _abc_flat(s: np.ndarray, deriv: int) -> tuple[np.ndarray, np.ndarray, np.nda
     return A, B, C
 
 
+_HORNER_TABLE = np.array([[0.0] * d + _HORNER[d][c] for d in range(3) for c in range(3)])
+"""(9, terms): row ``3 d + c`` the Horner coefficients of the ``d``-th derivative of A, B, C (c = 0, 1, 2),
+highest power first, led by zeros to one length (``0 · s + 0`` keeps them exact)"""
+_HORNER_TABLE.setflags(write=False)
+
+
+def _abc_jet(s: np.ndarray) -> np.ndarray:
+    """``(3, 3, *s.shape)``: ``[d, c]`` the ``d``-th s-derivative (0..2) of A, B, C (c = 0, 1, 2), the same
+    values as :func:`_abc` (the same series and closed forms), all nine in one Horner pass."""
+    shape = s.shape
+    s = s.reshape(-1)
+    out = np.empty((9, s.size))
+    small = s < _SERIES_ANGLE**2
+    every = bool(np.all(small))
+    ss = s if every else s[small]
+    if ss.size:
+        acc = np.zeros((9, ss.size))
+        for col in _HORNER_TABLE.T:
+            acc = acc * ss + col[:, None]
+        if every:
+            out = acc
+        else:
+            out[:, small] = acc
+    if not every:
+        big = ~small
+        t = np.sqrt(s[big])
+        sn, cs = np.sin(t), np.cos(t)
+        a1 = cs / t - sn / t**2
+        b1 = sn / t**2 - 2 * (1 - cs) / t**3
+        c1 = (1 - cs) / t**3 - 3 * (t - sn) / t**4
+        a2 = -sn / t - 2 * cs / t**2 + 2 * sn / t**3
+        b2 = cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4
+        c2 = sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5
+        out[:, big] = [sn / t, (1 - cs) / t**2, (t - sn) / t**3,
+                       a1 / (2 * t), b1 / (2 * t), c1 / (2 * t),
+                       (a2 - a1 / t) / (4 * t**2), (b2 - b1 / t) / (4 * t**2), (c2 - c1 / t) / (4 * t**2)]
+    return out.reshape((3, 3) + shape)
+
+
 def exp(r: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector (Rodrigues): ``(..., 3) -> (..., 3, 3)``."""
     r = np.asarray(r, dtype=float)
@@ -238,15 +277,25 @@ def left_jacobian_jet(
         J1 = B1 * K0 + B0 * K1 + C1 * Q0 + C0 * Q1
         J2 = B2 * K0 + 2 * B1 * K1 + B0 * K2 + C2 * Q0 + 2 * C1 * Q1 + C0 * Q2
         return J0, J1, J2
+    return _left_jacobian_jet(r, rd, rdd)[1:]
+
+
+def exp_left_jacobian_jet(
+    r: np.ndarray, rd: np.ndarray, rdd: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``exp(r)`` and :func:`left_jacobian_jet` of stacks of rotation vectors (``(..., 3)``, at least 2-d),
+    sharing ``[r]x`` and the Rodrigues coefficients: the same values as the two functions."""
+    return _left_jacobian_jet(r, rd, rdd)
+
+
+def _left_jacobian_jet(r, rd, rdd):
     s0 = np.einsum("...i,...i->...", r, r)
     s1 = 2 * np.einsum("...i,...i->...", r, rd)
     s2 = 2 * (np.einsum("...i,...i->...", rd, rd) + np.einsum("...i,...i->...", r, rdd))
-    _, B0, C0 = _abc(s0, 0)
-    _, Bs, Cs = _abc(s0, 1)
-    _, Bss, Css = _abc(s0, 2)
+    (A0, B0, C0), (_, Bs, Cs), (_, Bss, Css) = _abc_jet(np.asarray(s0, dtype=float))
     B1, C1 = Bs * s1, Cs * s1
     B2, C2 = Bss * s1**2 + Bs * s2, Css * s1**2 + Cs * s2
-    K0, K1, K2 = hat(r), hat(rd), hat(rdd)
+    K0, K1, K2 = hat(np.stack(np.broadcast_arrays(r, rd, rdd)))
     Q0 = K0 @ K0
     Q1 = K1 @ K0 + K0 @ K1
     Q2 = K2 @ K0 + 2 * (K1 @ K1) + K0 @ K2
@@ -257,7 +306,8 @@ def left_jacobian_jet(
         e(B2) * K0 + 2 * e(B1) * K1 + e(B0) * K2
         + e(C2) * Q0 + 2 * e(C1) * Q1 + e(C0) * Q2
     )
-    return J0, J1, J2
+    R = np.eye(3) + e(A0) * K0 + e(B0) * Q0
+    return R, J0, J1, J2
 
 
 def quat_from_rotvec(r: np.ndarray) -> np.ndarray:
