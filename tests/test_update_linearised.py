@@ -3,8 +3,8 @@
 With the posterior at the prediction (``information_at = "prediction"``, the default) the last ``measure`` of a
 frame serves only the acceptance test of a step already below ``step_tolerance``; skipping it must leave the
 estimate and its covariance as they were (the step is the same; the test would have accepted it), save one
-evaluation per converged update, and report the linearised residuals ``r − H δ`` and cost (exact on a linear
-model). Expected values come from the same update with the evaluation done, or from the linear model itself.
+evaluation on most converged updates, and report the linearised residuals ``r − H δ`` and cost (exact on a
+linear model); a step that is small in prior stds but far from linear (a wide prior) must still be evaluated. Expected values come from the same update with the evaluation done, or from the linear model itself.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 
 from kinefuse.estimation import filter as kf_filter
 from kinefuse.estimation.filter import _Frame, run_filter
-from kinefuse.estimation.update import Status, map_update
+from kinefuse.estimation.update import LINEARISATION_TOLERANCE, Status, map_update
 from kinefuse.sensors import load_model
 from kinefuse.sim.simulate import SimOptions, simulate
 
@@ -44,7 +44,8 @@ def both(prob, x0, **kw):
 @pytest.mark.parametrize("shift", [1.0, 0.3, 0.05])
 def test_same_answer_one_evaluation_fewer_nonlinear(seed, shift):
     """The nonlinear two-link arm, from a radian off down to a few hundredths: the same X, P, status and
-    iterations; one ``measure`` fewer whenever it converged with no step rejected, none fewer otherwise."""
+    iterations; one ``measure`` fewer where the last step was taken on its linearisation (only ever the last,
+    and only after an evaluated step)."""
     prob = Arm(seed)
     x_true = np.array([0.3, 1.2, 0.30, 0.25, 0.0, 0.0])
     x0 = x_true + shift * np.array([1.0, -0.8, 0.02, -0.02, 0.01, 0.01])
@@ -54,27 +55,65 @@ def test_same_answer_one_evaluation_fewer_nonlinear(seed, shift):
     np.testing.assert_allclose(lin.P, full.P, rtol=1e-13, atol=1e-18)
     assert lin.status is full.status and lin.iterations == full.iterations
     assert lin.nis == full.nis and np.array_equal(lin.innovation, full.innovation)
-    skipped = full.status is Status.CONVERGED and all(e["accepted"] for e in full.log)
-    assert n_lin == n_full - (1 if skipped else 0)
-    assert n_full == full.iterations + 1
-    assert [e["measured"] for e in lin.log] == [True] * (lin.iterations - skipped) + [False] * skipped
-    # the reported cost: eq. 13 at X with the residuals linearised over the last step (< 0.1 prior stds)
-    assert lin.cost == pytest.approx(cost(prob, lin.X), rel=1e-2)
-    r_true, _ = prob.measure(lin.X)
-    assert np.max(np.abs(lin.r - r_true)) < 1e-2 * np.max(np.abs(r_true))
+    measured = [e["measured"] for e in lin.log]
+    skipped = measured.count(False)
+    assert measured == [True] * (lin.iterations - skipped) + [False] * skipped and skipped <= 1
+    assert n_full == full.iterations + 1 and n_lin == n_full - skipped
+    if skipped:
+        assert lin.status is Status.CONVERGED and lin.iterations >= 2 and all(e["accepted"] for e in lin.log)
+        # the reported cost: eq. 13 at X with the residuals linearised over the last step, within the
+        # documented bound of the linearisation's error
+        assert abs(lin.cost - cost(prob, lin.X)) <= LINEARISATION_TOLERANCE
+        assert abs(lin.cost - full.cost) <= LINEARISATION_TOLERANCE
+    else:
+        assert lin.cost == full.cost and np.array_equal(lin.r, full.r)
+
+
+def test_the_linearisation_is_used_on_most_of_these_updates():
+    """(that the test above exercises the skipped evaluation at all)"""
+    skips = 0
+    for seed in range(6):
+        prob = Arm(seed)
+        x0 = np.array([0.3, 1.2, 0.30, 0.25, 0.0, 0.0]) + 0.3 * np.array([1.0, -0.8, 0.02, -0.02, 0.01, 0.01])
+        _, n_full, _, n_lin = both(prob, x0, max_iterations=20, step_tolerance=0.1)
+        skips += n_full - n_lin
+    assert skips >= 4
+
+
+def test_a_small_step_under_a_wide_prior_is_evaluated():
+    """After a gap in the readings the prior can be so wide that a step of a few hundredths of a prior std is
+    a large, nonlinear move: z = sin(x) with a 300 rad prior std, started 1.2 rad from the reading's solution.
+    The first step is below the tolerance, its linearisation promises a cost near zero and the evaluation
+    rejects it: it must be evaluated (no step of the update has been evaluated before it to vouch for it)."""
+    sig, P = 0.01, np.array([[300.0**2]])
+    z = np.sin(0.3)
+
+    def measure(X):
+        return np.array([(z - np.sin(X[0])) / sig]), np.array([[np.cos(X[0]) / sig]])
+
+    x0 = np.array([1.5])
+    kw = dict(max_iterations=50, step_tolerance=0.1, covariance_at_prediction=True, keep_log=True)
+    full = map_update(x0, P, measure, **kw)
+    lin = map_update(x0, P, measure, linearise_last_step=True, **kw)
+    assert full.log[0]["step"] < 0.1 and not full.log[0]["accepted"]  # the trap is there
+    assert all(e["measured"] for e in lin.log)
+    np.testing.assert_array_equal(lin.X, full.X)
+    assert lin.cost == full.cost
 
 
 def test_linear_model_the_linearisation_is_exact():
     """On ``z = C x + v`` the linearised residuals and cost are those evaluated at the estimate."""
-    for seed in range(4):
+    skips = 0
+    for seed in range(6):
         prob = Linear(seed, -6.0)
-        full, n_full, lin, n_lin = both(prob, prob.x0, max_iterations=50, step_tolerance=0.1)
-        assert lin.status is Status.CONVERGED and n_lin == n_full - 1
+        full, n_full, lin, n_lin = both(prob, prob.x0, max_iterations=50, step_tolerance=0.1, lambda0=0.5)
+        skips += n_full - n_lin
         np.testing.assert_array_equal(lin.X, full.X)
         np.testing.assert_array_equal(lin.P, full.P)
         r_true, _ = prob.measure(lin.X)
         np.testing.assert_allclose(lin.r, r_true, rtol=0, atol=1e-12 * np.max(np.abs(r_true)))
         assert lin.cost == pytest.approx(full.cost, rel=1e-12)
+    assert skips >= 3
 
 
 def test_after_a_rejection_every_step_is_evaluated():
@@ -115,6 +154,6 @@ def test_filter_same_estimates_fewer_evaluations(monkeypatch):
     np.testing.assert_allclose(lin.std, full.std, rtol=1e-9)
     assert np.array_equal(lin.iterations, full.iterations) and lin.status == full.status
     T = len(rec.time)
-    assert n_full - n_lin >= 0.9 * T, (n_full, n_lin, T)  # about one evaluation per frame fewer
+    assert n_full - n_lin >= 0.75 * T, (n_full, n_lin, T)  # about one evaluation per frame fewer
     for key, v in full.residual_sq.items():
         assert lin.residual_sq[key] == pytest.approx(v, rel=1e-3)

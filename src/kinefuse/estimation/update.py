@@ -26,6 +26,11 @@ from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
 COST_ROUNDING = 1e-13
 """a step is accepted when ``E_new <= E + COST_ROUNDING * max(E, 1)`` (E's own rounding)"""
+LINEARISATION_TOLERANCE = 1e-2
+"""``linearise_last_step``: a step is taken unevaluated only when the error of its linearised cost ``E_lin``,
+extrapolated from the last evaluated step (``e' = e (s'/s)²``, ``e = |r(x + δ) − (r − H δ)|`` of that step of
+length ``s``; cost error ``2 |r − H δ'| e' + e'²``), is below this (chi-square units) and below half the
+decrease ``E − E_lin`` that the linearisation promises (so that the evaluation would have accepted the step)"""
 
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
@@ -69,12 +74,14 @@ def map_update(
 
     ``linearise_last_step`` (only with ``covariance_at_prediction``, whose posterior needs no Jacobian at the
     optimum): a proposed step already below ``step_tolerance`` is taken without evaluating ``measure`` at its
-    end, as long as no step of this update has been rejected. Its residuals and cost are those of the
-    linearisation, ``r − H δ`` (whitened), which the LM step never makes worse than the current cost; they
-    differ from the evaluated ones by second-order terms in a step under ``step_tolerance`` prior stds. The
-    step itself, and so ``X`` and ``P``, are those that the confirming evaluation would have accepted; only if
-    it would have rejected the step (a cost rise beyond the linearisation's reach) do the answers differ, by
-    less than the tolerance. ``iterations`` counts the steps proposed either way; ``measure`` is then called
+    end, when no step of this update has been rejected and an earlier step was evaluated and accepted whose
+    linearisation error, extrapolated to the new step (quadratically in the step length), puts the error of the
+    linearised cost below :data:`LINEARISATION_TOLERANCE` and below half the decrease it promises. A step small in prior stds is not enough on its own:
+    after a gap in the readings the prior can be so wide that a 0.07-std step triples the cost that its
+    linearisation predicts to vanish. The residuals and cost of a step so taken are those of the
+    linearisation, ``r − H δ`` (whitened). The step itself, and so ``X`` and ``P``, are those that the
+    confirming evaluation would have accepted; only if it would have rejected the step do the answers differ
+    (by less than the step). ``iterations`` counts the steps proposed either way; ``measure`` is then called
     ``iterations`` times (with ``initial``, ``iterations − 1``) instead of once more; the log entry of the
     linearised step has ``"measured": False``. ``r`` and ``cost`` of the result are the linearised ones."""
     if linearise_last_step and not covariance_at_prediction:
@@ -99,6 +106,7 @@ def map_update(
     it = 0
     fresh = True  # HP and the factor belong to the current H
     rejected = False  # a step of this update has been rejected: every later step is evaluated
+    curvature = None  # |r(x + δ) − (r − H δ)| / s² of the last evaluated accepted step (s its length)
     while it < max_iterations:
         it += 1
         g = -y + H.T @ r
@@ -118,13 +126,20 @@ def map_update(
         x_new, y_new = x + dx, y + dy
         step = float(np.sqrt(max(dy @ dx, 0.0)))
         measured = True
-        if linearise_last_step and step < step_tolerance and not rejected:
-            r_new, H_new = r - H @ dx, H  # the linearisation at x (H_new is not used again: the loop ends)
-            cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
-            measured = not cost_new <= cost + COST_ROUNDING * max(cost, 1.0)  # (rounding only: evaluate then)
+        r_lin = r - H @ dx if linearise_last_step else None  # the residuals linearised at x
+        if linearise_last_step and step < step_tolerance and not rejected and curvature is not None:
+            e = curvature * step * step  # the linearisation's error extrapolated from the last evaluated step
+            cost_lin = float(y_new @ (x_new - X_pred) + r_lin @ r_lin)
+            err = 2 * float(np.sqrt(r_lin @ r_lin)) * e + e * e  # bound on |E(x + δ) − E_lin|
+            if err <= min(LINEARISATION_TOLERANCE, 0.5 * (cost - cost_lin)):  # (so the evaluation would accept)
+                r_new, H_new, cost_new = r_lin, H, cost_lin  # (H_new is not used again: the loop ends)
+                measured = False
         if measured:
             r_new, H_new = measure(x_new)
             cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
+            if r_lin is not None and step > 0:
+                d = r_new - r_lin
+                curv_new = float(np.sqrt(d @ d)) / (step * step)
         # accept a step whose cost change is within the rounding of E itself: near the optimum the true
         # decrease falls below it and a strict test would reject every step (and stall short of it)
         accept = cost_new <= cost + COST_ROUNDING * max(cost, 1.0)
@@ -132,6 +147,8 @@ def map_update(
             log.append({"iteration": it, "lambda": lam, "cost": cost, "candidate_cost": cost_new, "step": step,
                         "accepted": accept, "measured": measured})
         if accept:
+            if measured and r_lin is not None and step > 0:
+                curvature = curv_new
             x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
             fresh = False
             lam = max(lam / 10, 1e-9)
