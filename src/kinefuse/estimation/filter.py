@@ -230,9 +230,12 @@ def run_filter(
         nis = np.zeros(T)
         dof = np.zeros(T, int)
         groups = [residual_groups(s) for s in sensors]
-        res_sq = {key: 0.0 for g in groups for key, _ in g}
-        res_n = {key: 0 for g in groups for key, _ in g}
-        inn_sq = {key: 0.0 for g in groups for key, _ in g}
+        keys = list(dict.fromkeys(key for g in groups for key, _ in g))
+        # per sensor, the residual group (index into keys) of each of its components
+        group_of = [np.concatenate([np.full(sl.stop - sl.start, keys.index(key)) for key, sl in g]).astype(np.intp)
+                    for g in groups]
+        acc_res, acc_inn = np.zeros(len(keys)), np.zeros(len(keys))
+        acc_n = np.zeros(len(keys), dtype=np.int64)
         balls = ball_blocks(body)
         ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
         rblocks = rotation_blocks(layout)
@@ -320,7 +323,7 @@ def run_filter(
             X, P = res.X, res.P
             if D.shape[1] and frame.m and frame.use_params:
                 H = res.H
-                D = D - (P @ H.T) @ (H @ D + frame.alpha_jacobian(X_lin))
+                D = D - P @ (H.T @ (H @ D + frame.alpha_jacobian(X_lin)))  # (N x g products: g << m)
             X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
             if trace is not None:
                 trace.append(FrameTrace(tuple(i for i, _ in frame.present), frame.use_params, diverged,
@@ -329,14 +332,17 @@ def run_filter(
             status.append(res.status.name)
             nis[k], dof[k] = res.nis, frame.m
             if frame.m:
-                for key, sub in group_rows(frame, groups):
-                    res_sq[key] += float(np.sum((res.r[sub] * frame.noise[sub]) ** 2))
-                    res_n[key] += len(sub)
-                    inn_sq[key] += float(np.sum(res.innovation[sub] ** 2 / res.S_diag[sub]))
+                ids = np.concatenate([group_of[i] for i, _ in frame.present])
+                acc_res += np.bincount(ids, (res.r * frame.noise) ** 2, len(keys))
+                acc_n += np.bincount(ids, minlength=len(keys))
+                acc_inn += np.bincount(ids, res.innovation ** 2 / res.S_diag, len(keys))
             report(layout, X, P, D, mean[k], std[k], balls, ball_cov, k)
             if progress is not None:
                 progress(k + 1, T)
         seconds = _time.perf_counter() - t_start
+    res_sq = {key: float(v) for key, v in zip(keys, acc_res)}
+    res_n = {key: int(v) for key, v in zip(keys, acc_n)}
+    inn_sq = {key: float(v) for key, v in zip(keys, acc_inn)}
     for name, count in rejected.items():
         if count:
             warnings.append(f"{name}: {count} reading(s) rejected as outliers (normalised innovation beyond the "
