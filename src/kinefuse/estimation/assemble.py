@@ -7,6 +7,8 @@ sensor parameters, as in :class:`.layout.ParamIndex`). Nothing is whitened here.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..model.body import Body
@@ -15,27 +17,52 @@ from ..sensors.base import FrameState, Sensor
 from .layout import ParamIndex
 
 
-def stack(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, present: list[tuple[int, np.ndarray]],
-          sensor_params: list[np.ndarray], state: FrameState, kin: Kinematics, with_params: bool = True
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(r, H_x, H_p)``: residuals (m,), ``∂/∂[θ, θ', θ'']`` (m x 3n) and ``∂/∂p`` (m x m_p) of the readings
-    ``present`` (sensor index, reading), in that order."""
-    n, m_o = body.ncoords, len(params.offset_flat)
+@dataclass(frozen=True, eq=False)
+class StackPlan:
+    """Where one frame's readings go in ``(r, H_x, H_p)``: what :func:`stack` needs of ``present`` that does not
+    change with the state (built once per frame, used by every evaluation of its LM)."""
+
+    present: tuple[int, ...]  # the sensors, in row order
+    m: int  # residual rows
+    # per sensor type: (type, its sensors' indices, their rows, ((member, rows, own idx, p idx) of those with
+    # estimated parameters))
+    groups: tuple[tuple[type, tuple[int, ...], np.ndarray, tuple[tuple[int, slice, np.ndarray, np.ndarray], ...]],
+                  ...]
+
+
+def stack_plan(sensors: tuple[Sensor, ...], params: ParamIndex, present: list[int]) -> StackPlan:
     own_of = {i: (own, pidx) for i, own, pidx in params.sensor_slices}
     groups: dict[type, list] = {}
     start = 0
-    for i, z in present:
+    for i in present:
         d = sensors[i].tangent_dim
-        groups.setdefault(type(sensors[i]), []).append((i, z, slice(start, start + d)))
+        groups.setdefault(type(sensors[i]), []).append((i, slice(start, start + d)))
         start += d
-    r = np.empty(start)
-    Hx = np.zeros((start, 3 * n))
-    Hp = np.zeros((start, len(params.names)))
+    out = []
     for cls, members in groups.items():
-        idx = [i for i, _, _ in members]
-        rows = np.concatenate([np.arange(sl.start, sl.stop) for _, _, sl in members])
+        rows = np.concatenate([np.arange(sl.start, sl.stop) for _, sl in members])
+        owned = tuple((b, sl) + own_of[i] for b, (i, sl) in enumerate(members) if i in own_of)
+        out.append((cls, tuple(i for i, _ in members), rows, owned))
+    return StackPlan(tuple(present), start, tuple(out))
+
+
+def stack(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, present: list[tuple[int, np.ndarray]],
+          sensor_params: list[np.ndarray], state: FrameState, kin: Kinematics, with_params: bool = True,
+          plan: StackPlan | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(r, H_x, H_p)``: residuals (m,), ``∂/∂[θ, θ', θ'']`` (m x 3n) and ``∂/∂p`` (m x m_p) of the readings
+    ``present`` (sensor index, reading), in that order. ``plan``: :func:`stack_plan` of ``present``'s sensors
+    (built here if not given)."""
+    if plan is None:
+        plan = stack_plan(sensors, params, [i for i, _ in present])
+    n, m_o = body.ncoords, len(params.offset_flat)
+    zs = dict(present) if len(plan.groups) > 1 else None
+    r = np.empty(plan.m)
+    Hx = np.zeros((plan.m, 3 * n))
+    Hp = np.zeros((plan.m, len(params.names)))
+    for cls, idx, rows, owned in plan.groups:
+        z = [zs[i] for i in idx] if zs is not None else [z for _, z in present]
         rg, blocks, own = cls.evaluate_many([sensors[i] for i in idx], body, state, kin,
-                                            [sensor_params[i] for i in idx], [z for _, z, _ in members])
+                                            [sensor_params[i] for i in idx], z)
         r[rows] = rg
         for b, blk in enumerate(("q", "qd", "qdd")):
             if blocks[blk] is not None:
@@ -43,8 +70,7 @@ def stack(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, present: 
         if with_params and len(params.names):
             if blocks["offset"] is not None and m_o:
                 Hp[rows, :m_o] = blocks["offset"][:, params.offset_flat]
-            for (i, _, sl), Jp in zip(members, own):
-                if i in own_of and Jp is not None:
-                    o, pidx = own_of[i]
-                    Hp[sl, pidx] = Jp[:, o]
+            for b, sl, o, pidx in owned:
+                if own[b] is not None:
+                    Hp[sl, pidx] = own[b][:, o]
     return r, Hx, Hp

@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
-from .assemble import stack
+from .assemble import stack, stack_plan
 from .layout import StateLayout, build_params
 from .observability import (coordinate_rank, describe, readable_combinations, release_by_dynamics,
                             unobservable_basis)
@@ -136,6 +136,7 @@ class _Frame:
         self.m = start
         self._alpha: dict[bytes, np.ndarray] = {}
         self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
+        self.plan = stack_plan(layout.sensors, layout.params, [i for i, _ in present])
 
     def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
         """Whitened ``∂r/∂α`` (m x g): the Jacobian of the unobservable combinations (cached by ``measure``)."""
@@ -155,7 +156,7 @@ class _Frame:
         kin = forward(L.body, q, qd, qdd, offsets, columns=True)
         state = FrameState(q, qd, qdd, offsets)
         r, Hx, Hp = stack(L.body, L.sensors, L.params, self.present, L.sensor_params(p), state, kin,
-                          self.use_params)
+                          self.use_params, self.plan)
         H = np.zeros((self.m, L.size))
         H[:, : 3 * L.n] = Hx
         r /= self.noise
