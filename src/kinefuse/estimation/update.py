@@ -95,7 +95,8 @@ def map_update(
     H0 = H
     HP = initial[2] if initial is not None and len(initial) > 2 else H @ P_pred
     HP0 = HP
-    S0 = HP @ H.T + np.eye(r.size)
+    M = HP @ H.T  # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
+    S0 = M + np.eye(r.size)
     c0 = cho_factor(S0, lower=True)
     nis = float(r @ cho_solve(c0, r))
     innovation, S_diag = r.copy(), np.diag(S0).copy()
@@ -113,7 +114,8 @@ def map_update(
         a = 1.0 + lam
         if not fresh:
             HP = H @ P_pred
-        S = HP @ H.T / a + np.eye(r.size)
+            M = HP @ H.T
+        S = M / a + np.eye(r.size)
         try:
             cS = cho_factor(S, lower=True)
         except np.linalg.LinAlgError:
