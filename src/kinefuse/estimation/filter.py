@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
-from .assemble import stack
+from .assemble import stack, stack_plan
 from .layout import StateLayout, build_params
 from .observability import (coordinate_rank, describe, gyroscope_bias_directions, readable_combinations,
                             release_by_dynamics, unobservable_basis)
@@ -53,7 +53,8 @@ class FilterOutput:
     status: tuple[str, ...]  # (T,) Status name per frame
     nis: np.ndarray  # (T,) normalised innovation squared at the prediction
     dof: np.ndarray  # (T,) number of residual components in the frame
-    residual_sq: dict[str, float]  # sensor -> sum of squared residuals at the estimate (reading units;
+    residual_sq: dict[str, float]  # sensor -> sum of squared residuals at the estimate (reading units; with
+    # information_at = "prediction" those of the last step linearised, see map_update's linearise_last_step;
     # a pose's rotation residuals under '<sensor>.rotation')
     residual_count: dict[str, int]  # sensor -> number of residual components
     innovation_sq: dict[str, float]  # sensor -> sum of r̃² / S_ii (normalised innovations)
@@ -136,6 +137,7 @@ class _Frame:
         self.m = start
         self._alpha: dict[bytes, np.ndarray] = {}
         self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
+        self.plan = stack_plan(layout.sensors, layout.params, [i for i, _ in present])
 
     def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
         """Whitened ``∂r/∂α`` (m x g): the Jacobian of the unobservable combinations (cached by ``measure``)."""
@@ -155,7 +157,7 @@ class _Frame:
         kin = forward(L.body, q, qd, qdd, offsets, columns=True)
         state = FrameState(q, qd, qdd, offsets)
         r, Hx, Hp = stack(L.body, L.sensors, L.params, self.present, L.sensor_params(p), state, kin,
-                          self.use_params)
+                          self.use_params, self.plan)
         H = np.zeros((self.m, L.size))
         H[:, : 3 * L.n] = Hx
         r /= self.noise
@@ -230,9 +232,12 @@ def run_filter(
         nis = np.zeros(T)
         dof = np.zeros(T, int)
         groups = [residual_groups(s) for s in sensors]
-        res_sq = {key: 0.0 for g in groups for key, _ in g}
-        res_n = {key: 0 for g in groups for key, _ in g}
-        inn_sq = {key: 0.0 for g in groups for key, _ in g}
+        keys = list(dict.fromkeys(key for g in groups for key, _ in g))
+        # per sensor, the residual group (index into keys) of each of its components
+        group_of = [np.concatenate([np.full(sl.stop - sl.start, keys.index(key)) for key, sl in g]).astype(np.intp)
+                    for g in groups]
+        acc_res, acc_inn = np.zeros(len(keys)), np.zeros(len(keys))
+        acc_n = np.zeros(len(keys), dtype=np.int64)
         balls = ball_blocks(body)
         ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
         rblocks = rotation_blocks(layout)
@@ -275,9 +280,10 @@ def run_filter(
                 # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
                 all_rejected = all_rejected + 1 if frame.m <= m_all / 2 else 0
             X_lin = X  # where the posterior information is evaluated (the prediction, by default)
+            at_prediction = options.information_at == "prediction" and not reinit
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
-                                 covariance_at_prediction=options.information_at == "prediction" and not reinit)
+                                 covariance_at_prediction=at_prediction, linearise_last_step=at_prediction)
                 ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
             except np.linalg.LinAlgError:
                 res, ok = None, False
@@ -319,7 +325,7 @@ def run_filter(
             X, P = res.X, res.P
             if D.shape[1] and frame.m and frame.use_params:
                 H = res.H
-                D = D - (P @ H.T) @ (H @ D + frame.alpha_jacobian(X_lin))
+                D = D - P @ (H.T @ (H @ D + frame.alpha_jacobian(X_lin)))  # (N x g products: g << m)
             X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
             if trace is not None:
                 trace.append(FrameTrace(tuple(i for i, _ in frame.present), frame.use_params, diverged,
@@ -328,14 +334,17 @@ def run_filter(
             status.append(res.status.name)
             nis[k], dof[k] = res.nis, frame.m
             if frame.m:
-                for key, sub in group_rows(frame, groups):
-                    res_sq[key] += float(np.sum((res.r[sub] * frame.noise[sub]) ** 2))
-                    res_n[key] += len(sub)
-                    inn_sq[key] += float(np.sum(res.innovation[sub] ** 2 / res.S_diag[sub]))
+                ids = np.concatenate([group_of[i] for i, _ in frame.present])
+                acc_res += np.bincount(ids, (res.r * frame.noise) ** 2, len(keys))
+                acc_n += np.bincount(ids, minlength=len(keys))
+                acc_inn += np.bincount(ids, res.innovation ** 2 / res.S_diag, len(keys))
             report(layout, X, P, D, mean[k], std[k], balls, ball_cov, k)
             if progress is not None:
                 progress(k + 1, T)
         seconds = _time.perf_counter() - t_start
+    res_sq = {key: float(v) for key, v in zip(keys, acc_res)}
+    res_n = {key: int(v) for key, v in zip(keys, acc_n)}
+    inn_sq = {key: float(v) for key, v in zip(keys, acc_inn)}
     for name, count in rejected.items():
         if count:
             warnings.append(f"{name}: {count} reading(s) rejected as outliers (normalised innovation beyond the "

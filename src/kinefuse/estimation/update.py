@@ -11,7 +11,8 @@ on the prior term, ``((1 + λ) P̃⁻¹ + Hᵀ V⁻¹ H) δ = −P̃⁻¹ (X −
 ``X − X̃ = P̃ y`` the step needs no inverse of ``P̃`` (whose eigenvalues span many decades) and only
 ``m x m`` solves (``m`` residuals). The posterior is ``P = P̃ − B ᵀ B`` with ``B = L_S⁻¹ H P̃`` and
 ``L_S L_Sᵀ = H P̃ Hᵀ + V`` (Woodbury: the same matrix as eq. 14). :func:`information_update` is the plain
-information form, kept as the reference the tests compare against.
+information form, kept as the reference the tests compare against. With the posterior at the prediction, the
+evaluation that would only confirm a step already below the tolerance can be skipped (``linearise_last_step``).
 """
 
 from __future__ import annotations
@@ -25,6 +26,11 @@ from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
 COST_ROUNDING = 1e-13
 """a step is accepted when ``E_new <= E + COST_ROUNDING * max(E, 1)`` (E's own rounding)"""
+LINEARISATION_TOLERANCE = 1e-2
+"""``linearise_last_step``: a step is taken unevaluated only when the error of its linearised cost ``E_lin``,
+extrapolated from the last evaluated step (``e' = e (s'/s)²``, ``e = |r(x + δ) − (r − H δ)|`` of that step of
+length ``s``; cost error ``2 |r − H δ'| e' + e'²``), is below this (chi-square units) and below half the
+decrease ``E − E_lin`` that the linearisation promises (so that the evaluation would have accepted the step)"""
 
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
@@ -60,10 +66,27 @@ def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
+    linearise_last_step: bool = False,
 ) -> UpdateResult:
     """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item. ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
-    ``EstimationOptions.information_at``)."""
+    ``EstimationOptions.information_at``).
+
+    ``linearise_last_step`` (only with ``covariance_at_prediction``, whose posterior needs no Jacobian at the
+    optimum): a proposed step already below ``step_tolerance`` is taken without evaluating ``measure`` at its
+    end, when no step of this update has been rejected and an earlier step was evaluated and accepted whose
+    linearisation error, extrapolated to the new step (quadratically in the step length), puts the error of the
+    linearised cost below :data:`LINEARISATION_TOLERANCE` and below half the decrease it promises. A step small in prior stds is not enough on its own:
+    after a gap in the readings the prior can be so wide that a 0.07-std step triples the cost that its
+    linearisation predicts to vanish. The residuals and cost of a step so taken are those of the
+    linearisation, ``r − H δ`` (whitened). The step itself, and so ``X`` and ``P``, are those that the
+    confirming evaluation would have accepted; only if it would have rejected the step do the answers differ
+    (by less than the step). ``iterations`` counts the steps proposed either way; ``measure`` is then called
+    ``iterations`` times (with ``initial``, ``iterations − 1``) instead of once more; the log entry of the
+    linearised step has ``"measured": False``. ``r`` and ``cost`` of the result are the linearised ones."""
+    if linearise_last_step and not covariance_at_prediction:
+        raise ValueError("linearise_last_step needs covariance_at_prediction (the posterior at the optimum needs "
+                         "the Jacobian there)")
     r, H = measure(X_pred) if initial is None else initial[:2]
     if r.size == 0:
         return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
@@ -72,7 +95,8 @@ def map_update(
     H0 = H
     HP = initial[2] if initial is not None and len(initial) > 2 else H @ P_pred
     HP0 = HP
-    S0 = HP @ H.T + np.eye(r.size)
+    M = HP @ H.T  # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
+    S0 = M + np.eye(r.size)
     c0 = cho_factor(S0, lower=True)
     nis = float(r @ cho_solve(c0, r))
     innovation, S_diag = r.copy(), np.diag(S0).copy()
@@ -82,13 +106,16 @@ def map_update(
     log: list[dict] = []
     it = 0
     fresh = True  # HP and the factor belong to the current H
+    rejected = False  # a step of this update has been rejected: every later step is evaluated
+    curvature = None  # |r(x + δ) − (r − H δ)| / s² of the last evaluated accepted step (s its length)
     while it < max_iterations:
         it += 1
         g = -y + H.T @ r
         a = 1.0 + lam
         if not fresh:
             HP = H @ P_pred
-        S = HP @ H.T / a + np.eye(r.size)
+            M = HP @ H.T
+        S = M / a + np.eye(r.size)
         try:
             cS = cho_factor(S, lower=True)
         except np.linalg.LinAlgError:
@@ -99,16 +126,31 @@ def map_update(
         dy = (g - H.T @ t) / a
         dx = P_pred @ dy
         x_new, y_new = x + dx, y + dy
-        r_new, H_new = measure(x_new)
-        cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
         step = float(np.sqrt(max(dy @ dx, 0.0)))
+        measured = True
+        r_lin = r - H @ dx if linearise_last_step else None  # the residuals linearised at x
+        if linearise_last_step and step < step_tolerance and not rejected and curvature is not None:
+            e = curvature * step * step  # the linearisation's error extrapolated from the last evaluated step
+            cost_lin = float(y_new @ (x_new - X_pred) + r_lin @ r_lin)
+            err = 2 * float(np.sqrt(r_lin @ r_lin)) * e + e * e  # bound on |E(x + δ) − E_lin|
+            if err <= min(LINEARISATION_TOLERANCE, 0.5 * (cost - cost_lin)):  # (so the evaluation would accept)
+                r_new, H_new, cost_new = r_lin, H, cost_lin  # (H_new is not used again: the loop ends)
+                measured = False
+        if measured:
+            r_new, H_new = measure(x_new)
+            cost_new = float(y_new @ (x_new - X_pred) + r_new @ r_new)
+            if r_lin is not None and step > 0:
+                d = r_new - r_lin
+                curv_new = float(np.sqrt(d @ d)) / (step * step)
         # accept a step whose cost change is within the rounding of E itself: near the optimum the true
         # decrease falls below it and a strict test would reject every step (and stall short of it)
         accept = cost_new <= cost + COST_ROUNDING * max(cost, 1.0)
         if keep_log:
             log.append({"iteration": it, "lambda": lam, "cost": cost, "candidate_cost": cost_new, "step": step,
-                        "accepted": accept})
+                        "accepted": accept, "measured": measured})
         if accept:
+            if measured and r_lin is not None and step > 0:
+                curvature = curv_new
             x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
             fresh = False
             lam = max(lam / 10, 1e-9)
@@ -118,6 +160,7 @@ def map_update(
         else:
             lam *= 10
             fresh = True
+            rejected = True
             if lam > 1e8:
                 status = Status.STALLED
                 break
