@@ -39,7 +39,7 @@ KINDS = {
     "accel": {"position": [0.05, 0.01, -0.02], "position_std": 0.02, "rotation": [-0.4, 0.3, 0.2],
               "rotation_std": 0.05, "bias": [0.1, 0.0, -0.1], "bias_std": 0.05, "noise": 0.05},
     "magnetometer": {"rotation": [0.1, 0.5, -0.2], "rotation_std": 0.05, "bias": [0.05, -0.1, 0.02],
-                     "bias_std": 0.05, "noise": 0.01},
+                     "bias_std": 0.05, "gain": 0.8, "gain_std": 0.1, "noise": 0.01},
     "orientation": {"rotation": [0.3, 0.2, 0.1], "rotation_std": 0.05, "heading": 0.7, "heading_std": 1.0,
                     "noise": 0.01},
 }

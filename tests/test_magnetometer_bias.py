@@ -1,11 +1,13 @@
-"""A magnetometer's hard-iron offset (``bias``, a kinefuse extension) is estimated like a gyroscope's bias.
+"""A magnetometer's hard-iron offset (``bias``) and scale (``gain``), kinefuse extensions, are estimated like a
+gyroscope's bias.
 
 The model is docs/models/ring_chain.toml cut to its IMUs (``ring_chain`` of test_imu_estimation), its
-magnetometers given a bias prior of 0.2 and a noise of 0.1 (readings of norm about 0.65); the simulator draws the true biases from
-that prior. No shared data is needed. With the default observability analysis (``frame``) the filter holds at
-their prior the parameters that one frame's readings cannot fix, which here includes those of the IMUs on
-seg1-seg3 (the free base, the spherical joint, the hinge on the play joint): only the magnetometers of seg4 and
-seg5 must learn their bias; every magnetometer's estimate must stay within 3 std of the truth.
+magnetometers given a bias prior of 0.2 (and a gain prior of 0.2) and a noise of 0.1 (readings of norm about
+0.65); the simulator draws the true values from those priors. No shared data is needed. The filter holds at
+their prior the parameters that one frame's readings cannot fix (the default observability analysis releases
+only the gyroscope biases), which here includes those of the IMUs on seg1-seg3 (the free base, the spherical
+joint, the hinge on the play joint): only the magnetometers of seg4 and seg5 must learn theirs; every
+magnetometer's estimate must stay within 3 std of the truth.
 """
 
 from __future__ import annotations
@@ -42,3 +44,23 @@ def test_magnetometer_hard_iron_bias_is_estimated():
         if s["segment"] in ("seg4", "seg5"):
             assert np.all(std < 0.25 * BIAS_STD), (s["name"], std)
         assert np.all(np.abs(est - true) < 3 * std), (s["name"], est, true, std)
+
+
+def test_magnetometer_gain_is_estimated():
+    spec = copy.deepcopy(ring_chain(("acc", "gyr", "mag")).raw)
+    mags = [s for s in spec["sensors"] if s["type"] == "magnetometer"]
+    for s in mags:
+        s["bias_std"] = BIAS_STD
+        s["gain_std"] = 0.2
+        s["noise"] = 0.1
+    model = load_model(spec)
+    sim = simulate(model, SimOptions(duration=8.0, rate=40.0, seed=5, motion="random"))
+    res = estimate(model, sim.recording)
+    for s in mags:
+        name = f"{s['name']}.gain"
+        true = sim.truth[-1, sim.truth_columns.index(name)]
+        assert true != 1.0  # drawn from the prior
+        est, std = res.value(name)[-1], res.std(name)[-1]
+        if s["segment"] in ("seg4", "seg5"):
+            assert std < 0.25 * 0.2, (name, std)
+        assert abs(est - true) < 3 * std, (name, est, true, std)
