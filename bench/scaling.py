@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
+import platform
 import statistics
 from pathlib import Path
 
@@ -61,9 +63,6 @@ def main() -> None:
                 lines.append(f"| {label} | {model.body.ncoords} | {m} | {calibration} | {states} | "
                              f"{iters:.1f} | {statistics.median(fps):.1f} |")
                 print(lines[-1], flush=True)
-    import datetime
-    import platform
-
     head = (f"# Filter cost against model size\n\nWritten by `python bench/scaling.py --frames {a.frames} --repeats "
             f"{a.repeats} --out {a.out}` on {datetime.date.today()} (python {platform.python_version()}, one BLAS "
             "thread). Simulated trials at 100 Hz (seed 1); frames/s is the filter's estimator loop. The cost "
