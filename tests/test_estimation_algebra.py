@@ -489,16 +489,40 @@ def test_log_costs_never_increase_and_are_the_map_cost():
     assert [e["iteration"] for e in log] == list(range(1, len(log) + 1))
 
 
+def undamped_bound(e):
+    """A bound on the logged step's length without the damping: ``1 + λ`` times the damped one."""
+    return e["step"] * (1.0 + e["lambda"])
+
+
 def test_converged_when_step_below_tolerance():
     prob = Linear(4, -6.0)
     res = map_update(prob.x0, prob.P, prob.measure, max_iterations=50, step_tolerance=0.1, keep_log=True)
     assert res.status is Status.CONVERGED
-    assert res.log[-1]["step"] < 0.1 and res.log[-1]["candidate_cost"] <= res.log[-1]["cost"]
+    assert undamped_bound(res.log[-1]) < 0.1 and res.log[-1]["candidate_cost"] <= res.log[-1]["cost"]
     # it stopped at the first accepted step under the tolerance
     for e in res.log[:-1]:
-        assert e["step"] >= 0.1 or e["candidate_cost"] > e["cost"]
+        assert undamped_bound(e) >= 0.1 or e["candidate_cost"] > e["cost"]
     x_kf, _, _ = kalman_update(prob.x0, prob.P, prob.C, prob.V, prob.z)
     assert np.max(np.abs((prob.U.T @ (res.X - x_kf)) / np.sqrt(prob.ev))) < 0.1  # within the tolerance
+
+
+def test_a_step_small_only_because_it_was_damped_is_not_convergence():
+    """One reading z = exp(x) of e² (noise 0.1) under a prior N(0, 300²): from x = 0 the Gauss-Newton step
+    overshoots far uphill, and after the rejections the damping (1 + λ up to 1e8 on the prior term) shrinks the
+    step to thousandths of a prior std. Taken as convergence, that stopped at x = 0.53 with cost 3242; the
+    optimum is x = 2 (the prior's pull is ~1e-5 there)."""
+    def measure(x):
+        e = np.exp(x[0])
+        return np.array([(np.e**2 - e) / 0.1]), np.array([[e / 0.1]])
+
+    res = map_update(np.zeros(1), np.array([[300.0**2]]), measure, max_iterations=50, step_tolerance=0.1,
+                     keep_log=True)
+    assert res.status is Status.CONVERGED
+    assert res.X[0] == pytest.approx(2.0, abs=1e-4) and res.cost < 1e-3
+    # the case is the one described: an accepted step below the tolerance, but only because of the damping
+    early = [e for e in res.log[:-1] if e["accepted"] and e["step"] < 0.1]
+    assert early and all(undamped_bound(e) >= 0.1 for e in early)
+    assert max(e["lambda"] for e in early) >= 1e6
 
 
 def test_max_iterations_far_from_optimum():

@@ -171,6 +171,45 @@ def test_parameters_wait_for_a_frame_that_determines_every_coordinate():
     assert np.all(out.std[-1, n3:] < prior.std)
 
 
+#: fullbody markers kept in the first second of :func:`test_error_bars_are_honest_before_the_calibration_starts`
+FEW_MARKERS = ("LASI", "RASI", "RTHI", "RKNE", "LTHI", "LKNE", "C7", "CLAV")
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_error_bars_are_honest_before_the_calibration_starts(seed):
+    """Simulated fullbody (60 Hz, 2 s, placements and segment sizes drawn from their 1-2 cm priors, 5 mm
+    marker noise) with only eight markers on the pelvis, thighs and torso in the first second: no frame
+    determines every coordinate, so the parameters wait at their prior until t = 1 s. Until then each frame's
+    readings are weighted with the placements' prior uncertainty considered (``filter.considered``). The
+    coordinates those markers see are estimated with honest error bars.
+
+    Measured (seeds 1, 2; RMS of error/std over the first second, over the pelvis, torso and thigh
+    coordinates): 1.08 and 1.30; with the placements' uncertainty dropped, as before, 2.64 and 2.67 (the
+    markers fitted to their 5 mm noise by moving the coordinates). 0.5 s after the calibration starts, every
+    coordinate: 1.51 and 1.80 (1.91 and 2.14 before). Normalised innovations per component before the start:
+    0.33 on average (seed 1)."""
+    model = load_model("fullbody")
+    sim = simulate(model, SimOptions(duration=2.0, rate=60.0, seed=seed))
+    rec = sim.recording
+    early = rec.time < 1.0
+    readings = []
+    for s in model.sensors:
+        v = rec.values[:, [rec.columns.index(c) for c in s.columns]].copy()
+        if s.name not in FEW_MARKERS:
+            v[early] = np.nan
+        readings.append(v)
+    out = run_filter(model.body, model.sensors, rec.time, readings, EstimationOptions())
+    k0 = int(np.sum(early))
+    assert out.started_frame == k0 and out.events == ()
+    n = model.body.ncoords
+    seen = [i for i, name in enumerate(out.names[:n]) if name.startswith(("pelvis", "thigh", "torso"))]
+    z = (out.mean[:k0, seen] - sim.q[:k0, seen]) / out.std[:k0, seen]
+    assert np.sqrt(np.mean(z**2)) < 1.6
+    assert 0.1 < np.mean(out.nis[:k0] / out.dof[:k0]) < 1.5
+    z_after = (out.mean[k0 + 30:, :n] - sim.q[k0 + 30:]) / out.std[k0 + 30:, :n]
+    assert np.sqrt(np.mean(z_after**2)) < 2.0
+
+
 def _corrupt(sim, sensors, frames, shift=np.zeros(3), turn=np.zeros(3)):
     values = np.array(sim.recording.values)
     for s in sensors:

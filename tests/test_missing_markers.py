@@ -7,11 +7,12 @@ markers fit to a few millimetres, and the error bars grow where markers are miss
 mean posterior std of its coordinates is clearly larger over the frames in which most of its markers are
 missing than over the frames in which all of them are present.
 
-Measured on the version that added this file (1249 frames, about 12 s for the estimate on the 2-core test
-machine): 50.2 % of the file's marker-frames missing (44 points; 44.2 % of the model's 26 markers), marker RMS
-2.8 mm per component (the largest per-marker RMS is 4.8 mm, RTB1), and std ratios of 2.8 (pelvis) to about
-200 (shanks and feet) between the frames where the segment's markers are mostly missing and where all are
-present. The bounds below leave room for that.
+Measured (1249 frames, about 6 s for the estimate on the 2-core test machine): 50.2 % of the file's
+marker-frames missing (44 points; 44.2 % of the model's 26 markers), marker RMS 3.2 mm per component (the
+largest per-marker RMS is 5.4 mm, LTB1), and std ratios of 4.0 (pelvis) to about 220 (shanks and feet) between
+the frames where the segment's markers are mostly missing and where all are present. (Before the frames
+preceding the calibration weighed the placements' prior uncertainty, frames 0-346 here: 2.8 mm, 4.8 mm RTB1, and
+ratios 2.8 to 200.) The bounds below leave room for that.
 
 Skips when the shared data (../shared/data/missing_markers_c3d) or ezc3d is not available.
 """
@@ -129,7 +130,10 @@ def test_with_the_default_outlier_gate_it_runs_to_the_end_too(trial, tmp_path):
     """The gate's predicted covariance includes the placement priors before the calibration starts (frame
     347 here) and the combinations held at their prior; without them it rejected the thigh markers from their
     first appearance until a divergence at frame 256. The model turns the gate off; with it on, nothing
-    diverges either."""
+    diverges either. Measured: 1 reading rejected, marker RMS 3.2 mm. Before the update weighed the
+    placements' prior uncertainty too (in frames 225-263 only two to five thigh markers are seen, and each frame
+    moved the state by 10-19 prior stds to fit them to their 5 mm noise): 98 rejected and 4.0 mm, and with the
+    Levenberg-Marquardt iterations run to convergence, a divergence at frame 263."""
     cfg = tmp_path / "gate.toml"
     cfg.write_text("[estimation]\noutlier_probability = 1e-6\n")
     res = api.estimate(MODEL, TRIAL, config=cfg)
@@ -137,4 +141,4 @@ def test_with_the_default_outlier_gate_it_runs_to_the_end_too(trial, tmp_path):
     assert np.all(np.isfinite(res.output.mean))
     assert res.summary["marker_rms"] < MARKER_RMS_MAX
     used = sum(res.output.residual_count[m] for ms in SEGMENT_MARKERS.values() for m in ms) / 3  # readings
-    assert sum(res.summary["rejected"].values()) < 0.01 * used  # measured: 98 of about 18 000
+    assert sum(res.summary["rejected"].values()) < 0.001 * used  # measured: 1 of about 18 000 (98 before)

@@ -10,7 +10,10 @@ shapes stay fixed, a reading with any non-finite component is masked out of that
 
 Start-up: the parameters are held at their prior (no information, no drift) until the first frame whose
 readings determine every coordinate; the unobservable parameter combinations (:mod:`.observability`) are
-never updated. Divergence (the normalised innovation far outside its distribution for
+never updated. While the parameters are held, their prior uncertainty is not dropped: each frame's readings are
+weighted by their noise together with the spread that the uncertain placements and sizes give them
+(:func:`considered`, a per-frame "consider" covariance), so that a few markers on one segment, whose
+placements may be centimetres off, are not fitted to their millimetre noise by moving the coordinates. Divergence (the normalised innovation far outside its distribution for
 ``divergence_frames`` frames in a row, or a covariance that is no longer positive definite) re-initialises
 the kinematic states from the data, and is reported.
 """
@@ -22,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.special import chdtri  # (scipy.stats would add a second to every start-up)
 from threadpoolctl import threadpool_limits
 
@@ -124,10 +128,13 @@ def initial_state(layout: StateLayout, options: EstimationOptions,
 
 
 class _Frame:
-    """The readings of one frame bound to the state: ``measure(X) -> (r_w, H_w)``."""
+    """The readings of one frame bound to the state: ``measure(X) -> (r_w, H_w)``, whitened by the readings'
+    noise and, with ``whiten`` (a lower-triangular ``W``, ``W Wᵀ`` the frame's whitened noise covariance, see
+    :func:`considered`), decorrelated by ``W⁻¹`` as well."""
 
-    def __init__(self, layout: StateLayout, present: list[tuple[int, np.ndarray]], use_params: bool):
-        self.layout, self.present, self.use_params = layout, present, use_params
+    def __init__(self, layout: StateLayout, present: list[tuple[int, np.ndarray]], use_params: bool,
+                 whiten: np.ndarray | None = None):
+        self.layout, self.present, self.use_params, self.whiten = layout, present, use_params, whiten
         self.rows: list[tuple[int, slice]] = []
         start = 0
         for i, _ in present:
@@ -147,7 +154,17 @@ class _Frame:
         return self._alpha[key]
 
     def without(self, drop: set[int]) -> "_Frame":
+        """The frame without the readings of the sensors ``drop`` (and without ``whiten``, which was the
+        covariance of all of them)."""
         return _Frame(self.layout, [(i, z) for i, z in self.present if i not in drop], self.use_params)
+
+    def unwhiten(self, v: np.ndarray) -> np.ndarray:
+        """Residuals of ``measure`` back in noise-whitened units, reading by reading: ``W v``."""
+        return v if self.whiten is None else self.whiten @ v
+
+    def unwhiten_diag(self, S: np.ndarray) -> np.ndarray:
+        """The diagonal of ``W S Wᵀ``: a covariance of ``measure``'s residuals in noise-whitened units."""
+        return np.diag(S).copy() if self.whiten is None else np.sum((self.whiten @ S) * self.whiten, axis=1)
 
     def measure(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         L = self.layout
@@ -167,6 +184,9 @@ class _Frame:
             Hp /= self.noise[:, None]
             H[:, L.beta] = Hp @ L.T
             Ha = Hp @ L.T_alpha
+        if self.whiten is not None:
+            r = solve_triangular(self.whiten, r, lower=True)
+            H = solve_triangular(self.whiten, H, lower=True)
         if len(self._alpha) >= 256:  # a frame's LM makes at most max_iterations + 1 evaluations
             self._alpha.pop(next(iter(self._alpha)))
         self._alpha[X.tobytes()] = Ha
@@ -279,7 +299,11 @@ def run_filter(
                     rejected[sensors[i].name] += 1
                 # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
                 all_rejected = all_rejected + 1 if frame.m <= m_all / 2 else 0
+            if not started and frame.m and layout.nparams:
+                frame = considered(frame, X, P[layout.beta, layout.beta], D)
+                initial = None  # (the gate's residuals are not decorrelated)
             X_lin = X  # where the posterior information is evaluated (the prediction, by default)
+            P_pred = P
             at_prediction = options.information_at == "prediction" and not reinit
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
@@ -317,6 +341,9 @@ def run_filter(
                 X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
                 frame = _Frame(layout, present, started)  # every reading: the gate judged them by the lost state
+                if not started:
+                    frame = considered(frame, X, P[layout.beta, layout.beta], D)
+                P_pred = P
                 res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance)
                 X_lin = res.X
                 bad_run, reinit, recovered, last_reinit, all_rejected = 0, False, False, k, 0
@@ -335,9 +362,12 @@ def run_filter(
             nis[k], dof[k] = res.nis, frame.m
             if frame.m:
                 ids = np.concatenate([group_of[i] for i, _ in frame.present])
-                acc_res += np.bincount(ids, (res.r * frame.noise) ** 2, len(keys))
+                r_w, inn, S_diag = frame.unwhiten(res.r), frame.unwhiten(res.innovation), res.S_diag
+                if frame.whiten is not None:  # each reading's own residuals and innovation variance
+                    S_diag = frame.unwhiten_diag(res.H @ P_pred @ res.H.T + np.eye(frame.m))
+                acc_res += np.bincount(ids, (r_w * frame.noise) ** 2, len(keys))
                 acc_n += np.bincount(ids, minlength=len(keys))
-                acc_inn += np.bincount(ids, res.innovation ** 2 / res.S_diag, len(keys))
+                acc_inn += np.bincount(ids, inn ** 2 / S_diag, len(keys))
             report(layout, X, P, D, mean[k], std[k], balls, ball_cov, k)
             if progress is not None:
                 progress(k + 1, T)
@@ -418,6 +448,28 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
     keep = np.concatenate([np.arange(rows.start, rows.stop) for i, rows in frame.rows if i not in dropped] + [[]])
     keep = keep.astype(int)
     return kept, (r[keep], H[keep], HP[keep]), dropped
+
+
+def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray | None = None) -> _Frame:
+    """The frame, while the parameters are held at their prior, with their uncertainty considered: its
+    readings' whitened noise covariance becomes ``C = I + H_β P_ββ H_βᵀ + A Aᵀ`` (``H_β`` the readings'
+    Jacobian in the parameters and ``A = ∂r/∂α + H D`` that of the held combinations, both at ``X``), and
+    ``measure`` is decorrelated by the Cholesky factor of ``C``. This is each frame's marginal likelihood
+    with the parameters integrated out at their prior, as a Schmidt ("consider") filter has it, except that
+    the placements' errors, which are the same in every frame, are taken as independent between frames: the
+    state does not carry its correlation with them while they are held. A frame without readings, or a
+    model without parameters, is returned as it is."""
+    L = frame.layout
+    if not frame.m or not L.nparams:
+        return frame
+    full = _Frame(L, frame.present, True)
+    _, H = full.measure(X)
+    Hb = H[:, L.beta]
+    C = Hb @ P_beta @ Hb.T + np.eye(frame.m)
+    if L.G.shape[1]:
+        A = full.alpha_jacobian(X) + (H @ D if D is not None and D.shape[1] else 0.0)
+        C += A @ A.T
+    return _Frame(L, frame.present, False, np.linalg.cholesky(C))
 
 
 def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):

@@ -33,8 +33,8 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.spec import SpecError
 from ..sensors.base import Sensor
-from .filter import FilterOutput, FrameTrace, _Frame, ball_blocks, build_layout, group_rows, initial_state, \
-    report, residual_groups, run_filter
+from .filter import FilterOutput, FrameTrace, _Frame, ball_blocks, build_layout, considered, group_rows, \
+    initial_state, report, residual_groups, run_filter
 from .layout import StateLayout
 from .options import EstimationOptions
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
@@ -78,6 +78,10 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
         frames = [_Frame(layout, [(i, readings[i][k]) for i in tr.used], tr.use_params)
                   for k, tr in enumerate(trace)]
         ctx = _Context(layout, time, trace, frames, options, params_prior)
+        # before the calibration started, the filter weighted the readings with the parameters' prior
+        # uncertainty considered; the smoother keeps that weighting, fixed at the filter's estimate
+        P_beta = ctx.P0[layout.beta, layout.beta]
+        frames[:] = [f if tr.use_params else considered(f, tr.X, P_beta) for f, tr in zip(frames, trace)]
         changes: list[float] = []
         for _ in range(passes):
             fwd = ctx.forward(nominal, tick)
@@ -228,9 +232,9 @@ class _Context:
                 if g and frame.use_params:
                     D = D - B.T @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
                 fw.nis[k], fw.dof[k] = float(w @ w), frame.m
-                Sd = np.diag(S)
+                Sd, nu_w = frame.unwhiten_diag(S), frame.unwhiten(nu)
                 for key, sub in group_rows(frame, self.groups):
-                    inn[key] += float(np.sum(nu[sub] ** 2 / Sd[sub]))
+                    inn[key] += float(np.sum(nu_w[sub] ** 2 / Sd[sub]))
             fw.X[k], fw.P[k], fw.D[k] = X, P, D
             tick()
         fw.innovation_sq = inn
@@ -276,7 +280,7 @@ class _Context:
         for k, frame in enumerate(self.frames):
             if not frame.m:
                 continue
-            r, _ = frame.measure(xs[k])
+            r = frame.unwhiten(frame.measure(xs[k])[0])
             for key, sub in group_rows(frame, self.groups):
                 res_sq[key] += float(np.sum((r[sub] * frame.noise[sub]) ** 2))
                 res_n[key] += len(sub)

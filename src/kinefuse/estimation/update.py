@@ -37,7 +37,7 @@ Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 class Status(enum.Enum):
-    CONVERGED = "the step fell below step_tolerance prior standard deviations"
+    CONVERGED = "the step, undamped, fell below step_tolerance prior standard deviations"
     MAX_ITERATIONS = "max_iterations reached before the step fell below step_tolerance"
     NO_READINGS = "no readings in this frame: the prediction is the estimate"
     STALLED = "no step reduced the cost (damping exhausted); the best point is kept"
@@ -129,7 +129,7 @@ def map_update(
         step = float(np.sqrt(max(dy @ dx, 0.0)))
         measured = True
         r_lin = r - H @ dx if linearise_last_step else None  # the residuals linearised at x
-        if linearise_last_step and step < step_tolerance and not rejected and curvature is not None:
+        if linearise_last_step and step * (1.0 + lam) < step_tolerance and not rejected and curvature is not None:
             e = curvature * step * step  # the linearisation's error extrapolated from the last evaluated step
             cost_lin = float(y_new @ (x_new - X_pred) + r_lin @ r_lin)
             err = 2 * float(np.sqrt(r_lin @ r_lin)) * e + e * e  # bound on |E(x + δ) − E_lin|
@@ -153,10 +153,13 @@ def map_update(
                 curvature = curv_new
             x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
             fresh = False
-            lam = max(lam / 10, 1e-9)
-            if step < step_tolerance:
+            # converged when the undamped step would be small too: the damping (1 + λ on the prior term)
+            # shrinks a step by at most 1 + λ in the prior's metric, so a step small only because it was
+            # damped after rejections (under a wide prior, by a factor of up to 1e8) does not count
+            if step * (1.0 + lam) < step_tolerance:
                 status = Status.CONVERGED
                 break
+            lam = max(lam / 10, 1e-9)
         else:
             lam *= 10
             fresh = True
