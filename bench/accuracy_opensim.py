@@ -1,7 +1,8 @@
 """kinefuse against OpenSim 4.6's inverse kinematics on the shared walking trials (issue 4, item 5).
 
     python bench/accuracy_opensim.py CASE [--method filter|smoother] [--calibration all|sensors|off]
-                                          [--no-ik-setup] [--no-static] [--out DIR] [option=value ...]
+                                          [--no-ik-setup | --ik-setup FILE] [--no-static] [--out DIR]
+                                          [option=value ...]
 
 CASE is one of:
 
@@ -11,8 +12,10 @@ CASE is one of:
   and the walk itself: no separate scaling step;
 * ``rajagopal``: ``rajagopal_walk/subject_walk_scaled.osim`` on ``markers_walk.trc`` (static ``static_walk_1.trc``).
 
-The IK setup of the trial is passed (``--ik-setup``) unless ``--no-ik-setup``; the static trial is passed for the
-generic model unless ``--no-static``. ``option=value`` pairs set ``[estimation]`` options (numbers or strings).
+The IK setup of the trial is passed (``--ik-setup``) unless ``--no-ik-setup``; ``--ik-setup FILE`` passes another
+(e.g. a copy with some tasks off; the marker RMS is still over the markers of the case's own setup, those
+OpenSim's reference run used). The static trial is passed for the generic model unless ``--no-static``.
+``option=value`` pairs set ``[estimation]`` options (numbers or strings).
 
 Prints, per OpenSim coordinate, the RMS difference from OpenSim's IK over the frames OpenSim solved (deg, or
 mm for translations) and kinefuse's mean std there; the per-frame 3D marker RMS as OpenSim computes it
@@ -72,6 +75,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--method", default="filter", choices=("filter", "smoother"))
     ap.add_argument("--calibration", default=None, choices=("all", "sensors", "off"))
     ap.add_argument("--no-ik-setup", action="store_true")
+    ap.add_argument("--ik-setup", default=None, help="an IK setup or task file instead of the case's own")
     ap.add_argument("--no-static", action="store_true")
     ap.add_argument("--out", default=None, help="also write the result files here")
     ap.add_argument("--config", default=None, help="a kinefuse --config file (option=value pairs are added to it)")
@@ -92,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     for kv in a.options:
         key, _, val = kv.partition("=")
         overrides[key] = option_value(val)
-    setup = None if a.no_ik_setup else path("setup")
+    setup = None if a.no_ik_setup else Path(a.ik_setup) if a.ik_setup else path("setup")
     static = None if a.no_static else path("static")
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "config.toml"  # the overrides as a user's --config file would give them
@@ -130,6 +134,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  {col:24s} {d:7.2f} / {np.mean(res.std(names[0])[win]) * scale:6.2f}")
     if flex:
         print(f"hip/knee/ankle flexion: max RMS difference {max(flex):.2f} deg")
+    # the markers OpenSim's reference run used: its own setup's, whatever kinefuse was given
     used = [label_to_name(m) for m, w in read_ik_setup(path("setup")).marker_weights.items() if w > 0]
     names, errors = res.marker_errors(path("trial"), used)  # the markers OpenSim's IK used: a task, and in the file
     ours = marker_error_rms(errors[win])

@@ -78,3 +78,36 @@ def test_scale_std_in_a_spec_and_in_a_config(tmp_path):
         with_prior_stds(base, scale_std={"nope": 0.1})
     with pytest.raises(SpecError, match=r"must be a number >= 0 \(relative\)"):
         with_prior_stds(base, scale_std={"*": "big"})
+
+
+def test_a_knee_placed_by_its_joints_translation_scales_with_the_femur():
+    """OpenSim's gait2354 knee has a zero offset in the femur: its spline translation puts the tibia's origin
+    0.4 m down the femur. Scaling the femur must move the knee as OpenSim's scaling does (that translation, not
+    the zero offset, is what the scale multiplies); the talus offset (0, -0.43, 0) scales with the tibia."""
+    from pathlib import Path
+
+    osim = Path(__file__).resolve().parents[2] / "shared" / "data" / "gait2354_walk" / "gait2354_simbody.osim"
+    if not osim.is_file():
+        pytest.skip(f"shared test data not available: {osim}")
+    from kinefuse.model.kinematics import forward
+
+    base = load_model(str(osim))
+    model = with_prior_stds(base, scale_std={"femur_r": 0.1, "tibia_r": 0.1})
+    p = _params(model)
+    body = model.body
+    zero = np.zeros(body.ncoords)
+    kin = forward(body, zero, zero, zero)
+    cov = p.factor @ p.factor.T
+    for child, parent in (("tibia_r", "femur_r"), ("talus_r", "tibia_r")):
+        j, k = body.segment_index(child), body.segment_index(parent)
+        centre = kin.R[k].T @ (kin.p[j] - kin.p[k])
+        idx = [p.names.index(f"{child}.offset.{c}") for c in "xyz"]
+        np.testing.assert_allclose(cov[np.ix_(idx, idx)], np.diag(p.std[idx] ** 2) + 0.01 * np.outer(centre, centre),
+                                   atol=1e-15)
+    knee = kin.R[body.segment_index("femur_r")].T @ (kin.p[body.segment_index("tibia_r")]
+                                                     - kin.p[body.segment_index("femur_r")])
+    assert np.allclose(body.segments[body.segment_index("tibia_r")].offset, 0.0) and knee[1] < -0.35
+    # the femur's length in the generic model, 395.8 mm hip to knee (OpenSim's own kinematics agree with
+    # kinefuse's to 1e-14 m, tests/test_osim_model.py), is what a 10 % scale moves the knee by
+    i = p.names.index("tibia_r.offset.y")
+    assert np.sqrt(cov[i, i] - p.std[i] ** 2) == pytest.approx(0.1 * 0.3958, abs=2e-4)

@@ -13,9 +13,10 @@ readings determine every coordinate; the unobservable parameter combinations (:m
 never updated. While the parameters are held, their prior uncertainty is not dropped: each frame's readings are
 weighted by their noise together with the spread that the uncertain placements and sizes give them
 (:func:`considered`, a per-frame "consider" covariance), so that a few markers on one segment, whose
-placements may be centimetres off, are not fitted to their millimetre noise by moving the coordinates. Divergence (the normalised innovation far outside its distribution for
-``divergence_frames`` frames in a row, or a covariance that is no longer positive definite) re-initialises
-the kinematic states from the data, and is reported.
+placements may be centimetres off, are not fitted to their millimetre noise by moving the coordinates.
+Divergence (the normalised innovation far outside its distribution for ``divergence_frames`` frames in a row,
+or a covariance that is no longer positive definite) re-initialises the kinematic states from the data, and
+is reported.
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ from functools import cached_property
 import numpy as np
 
 from ..model.body import Body
+from ..model.kinematics import forward
 from ..sensors.base import Sensor
 
 
@@ -156,23 +157,29 @@ def _scale_factor(body: Body, sensors: tuple[Sensor, ...], names: tuple[str, ...
     """The prior covariance's Cholesky factor when segments have a ``scale_std``, else None.
 
     A segment of relative size ``1 + s``, ``s ~ N(0, scale_std²)``, moves what is fixed in its frame with it:
-    its children's joint offsets and its sensors' positions, each by ``s`` times its prior mean. So the prior
-    covariance is ``diag(std²) + Σ_k scale_std_k² v_k v_kᵀ``, ``v_k`` those prior means (zero elsewhere): a
-    marker and the joint centre near it move together when the segment is longer, as a scaling moves them.
-    Only estimated parameters take part."""
+    its children's joint centres and its sensors' positions, each by ``s`` times where it is in the segment's
+    frame: a sensor's prior mean position; a child's joint centre at the zero pose, which is its offset's prior
+    mean plus any translation of its joint at zero coordinates (an OpenSim knee's spline puts the knee 0.4 m
+    down the femur with a zero offset; OpenSim's scaling scales that translation too). So the prior covariance
+    is ``diag(std²) + Σ_k scale_std_k² v_k v_kᵀ``, ``v_k`` those positions in the offsets' and positions'
+    entries (zero elsewhere): a marker and the joint centre near it move together when the segment is longer,
+    as a scaling moves them. Only estimated parameters take part."""
     scaled = [(k, seg.scale_std) for k, seg in enumerate(body.segments) if seg.scale_std > 0]
     if not scaled or not names:
         return None
     index = {name: i for i, name in enumerate(names)}
     cov = np.diag(std**2)
+    zero = np.zeros(body.ncoords)
+    kin = forward(body, zero, zero, zero)  # the zero pose, offsets at their prior means
     for k, s in scaled:
         v = np.zeros(len(names))
-        for child in body.segments:
+        for j, child in enumerate(body.segments):
             if child.parent == k:
-                for c in "xyz":
+                centre = kin.R[k].T @ (kin.p[j] - kin.p[k])  # the child's joint centre in segment k's frame
+                for c, x in zip("xyz", centre):
                     i = index.get(f"{child.name}.offset.{c}")
                     if i is not None:
-                        v[i] = mean[i]
+                        v[i] = x
         for sensor in sensors:
             if sensor.segment == k:
                 for c in "xyz":
