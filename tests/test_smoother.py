@@ -212,3 +212,39 @@ def test_a_trial_too_big_for_memory_is_refused(arm_sim, monkeypatch):
     with pytest.raises(SpecError, match=r"--method smoother: 500 frames of \d+ states need .* GB") as e:
         estimate(model, sim.recording, method="smoother")
     assert "\n" not in str(e.value)
+
+
+def test_smoother_keeps_the_considered_weighting_before_the_calibration_starts():
+    """The fullbody case of test_filter_accuracy's start-up test (eight markers in the first second, so the
+    calibration starts at t = 1 s), smoothed: the frames before the start keep the filter's weighting of the
+    placements' prior uncertainty, and the error bars stay honest there and after. Measured (seed 1; seed 2 in
+    brackets): error / std RMS over the pelvis, torso and thigh coordinates of the first second 1.39 (1.70);
+    every coordinate from 0.5 s after the start 1.15 (1.14). About 8 s."""
+    from test_filter_accuracy import FEW_MARKERS
+
+    from kinefuse.io.recording import Recording
+    from kinefuse.sensors import load_model
+    from kinefuse.sim.simulate import SimOptions, simulate
+
+    model = load_model("fullbody")
+    sim = simulate(model, SimOptions(duration=2.0, rate=60.0, seed=1))
+    rec = sim.recording
+    early = rec.time < 1.0
+    values = np.array(rec.values)
+    for s in model.sensors:
+        if s.name not in FEW_MARKERS:
+            values[np.ix_(early, [rec.columns.index(c) for c in s.columns])] = np.nan
+    res = estimate(model, Recording(rec.time, rec.columns, values, "few markers first"), method="smoother")
+    k0 = int(early.sum())
+    assert res.output.started_frame == k0
+    names = list(model.body.coord_names)
+
+    def z(name, frames):
+        i = names.index(name)
+        return (res.value(name)[frames] - sim.q[frames, i]) / res.std(name)[frames]
+
+    seen = [c for c in names if c.startswith(("pelvis", "thigh", "torso"))]
+    before = np.concatenate([z(c, slice(0, k0)) for c in seen])
+    after = np.concatenate([z(c, slice(k0 + 30, None)) for c in names])
+    assert np.sqrt(np.mean(before**2)) < 1.8
+    assert np.sqrt(np.mean(after**2)) < 1.6
