@@ -75,13 +75,15 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
         t_start = _time.perf_counter()
         rblocks = rotation_blocks(layout)
         nominal = _unwrap(layout, trace, rblocks)
-        frames = [_Frame(layout, [(i, readings[i][k]) for i in tr.used], tr.use_params)
-                  for k, tr in enumerate(trace)]
-        ctx = _Context(layout, time, trace, frames, options, params_prior)
         # before the calibration started, the filter weighted the readings with the parameters' prior
-        # uncertainty considered; the smoother keeps that weighting, fixed at the filter's estimate
-        P_beta = ctx.P0[layout.beta, layout.beta]
-        frames[:] = [f if tr.use_params else considered(f, tr.X, P_beta) for f, tr in zip(frames, trace)]
+        # uncertainty considered (filter.considered); the smoother keeps that weighting, fixed at the
+        # filter's estimate of those frames (the parameters' covariance is their prior's until the start)
+        P_beta = initial_state(layout, options, params_prior)[1][layout.beta, layout.beta]
+        frames = []
+        for k, tr in enumerate(trace):
+            frame = _Frame(layout, [(i, readings[i][k]) for i in tr.used], tr.use_params)
+            frames.append(frame if tr.use_params else considered(frame, tr.X, P_beta))
+        ctx = _Context(layout, time, trace, frames, options, params_prior)
         changes: list[float] = []
         for _ in range(passes):
             fwd = ctx.forward(nominal, tick)
