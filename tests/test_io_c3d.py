@@ -352,3 +352,78 @@ def test_estimate_from_a_c3d_in_a_rotated_lab_equals_the_csv(tmp_path):
     err = np.abs(from_c3d.output.mean - from_csv.output.mean)
     assert np.max(err / from_csv.output.std) < 1e-3
     assert from_c3d.summary["marker_rms"] == pytest.approx(from_csv.summary["marker_rms"], rel=1e-3)
+
+
+#: Single-byte corruptions of walking2.c3d's parameter section on which ezc3d 1.7 itself, given the file, hangs
+#: (more than 20 s) or crashes the process with a segmentation fault (measured), and the reason kinefuse gives.
+CRASHERS = [
+    (4765, 10, "has 10 dimensions (at most 7)"),  # ANALOG:UNITS' dimension count: ezc3d hangs
+    (742, 221, "has 221 dimensions (at most 7)"),  # SUBJECTS:NAMES' dimension count: segmentation fault
+    (4662, 181, "analog samples but no ANALOG:SCALE"),  # the name ANALOG:SCALE garbled: segmentation fault
+    (6066, 140, "group entry at byte 6065 runs past the next entry"),  # EVENT_CONTEXT:DESCRIPTIONS' group id
+    # made a group's: segmentation fault
+    (2341, 128, "has group id -128"),  # POINT:DESCRIPTIONS' group id made -128: segmentation fault
+]
+
+_READ_ALL = """
+import sys
+from kinefuse.io.c3d import read_c3d
+from kinefuse.model.spec import SpecError
+for f in sys.argv[1:]:
+    try:
+        read_c3d(f)
+        print("read")
+    except SpecError as e:
+        print("error", str(e).replace(chr(10), " "))
+"""
+
+
+def _read_in_a_subprocess(files: list[Path]) -> list[str]:
+    """read_c3d on each file in one child process (so that a crash cannot take the test run with it); its
+    output lines, after checking that it exited normally."""
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", _READ_ALL, *map(str, files)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, f"the reader died (exit status {r.returncode}): {r.stderr[-500:]}"
+    lines = r.stdout.splitlines()
+    assert len(lines) == len(files)
+    return lines
+
+
+def test_parameter_sections_that_crash_ezc3d_are_rejected_first(tmp_path):
+    base = shared("missing_markers_c3d", "walking2.c3d").read_bytes()
+    files = []
+    for at, value, _ in CRASHERS:
+        data = bytearray(base)
+        assert data[at] != value
+        data[at] = value
+        files.append(tmp_path / f"byte{at}.c3d")
+        files[-1].write_bytes(bytes(data))
+    for f, line, (_, _, reason) in zip(files, _read_in_a_subprocess(files), CRASHERS):
+        assert line.startswith(f"error {f}: not a readable C3D file (") and reason in line, line
+
+
+def test_random_corruptions_of_the_parameter_section_never_crash(tmp_path):
+    """60 copies of walking2.c3d with 8 random bytes of the parameter section each replaced (seed 0): given
+    them directly, ezc3d 1.7 crashed on 2 (segmentation fault) and hung on 1. Through read_c3d every one is
+    read, or rejected with a one-line error naming the file. (Measured as well, on random corruptions with 1-11
+    bytes each: behind the first versions of the check ezc3d still crashed on 2 of 240 and on 1 of 240 more,
+    a parameter's group id turned into a group's or into -128; the check now rejects those too. Of 180 such
+    corruptions of ktk_wheelchair_clusters/sample_static.c3d, none crashed.)"""
+    base = shared("missing_markers_c3d", "walking2.c3d").read_bytes()
+    start = (base[0] - 1) * 512
+    nblocks = base[start + 2]
+    rng = np.random.default_rng(0)
+    files = []
+    for trial in range(60):
+        data = bytearray(base)
+        for _ in range(8):
+            data[start + 4 + int(rng.integers(0, nblocks * 512 - 4))] = int(rng.integers(0, 256))
+        files.append(tmp_path / f"c{trial}.c3d")
+        files[-1].write_bytes(bytes(data))
+    lines = _read_in_a_subprocess(files)
+    for f, line in zip(files, lines):
+        assert line == "read" or line.startswith(f"error {f}: "), line  # (one line: no newline in the message)
+    rejected = sum(line.startswith("error") for line in lines)
+    assert 10 <= rejected <= 50  # (measured: 36 rejected, 34 of them by the C3D checks; 24 read)

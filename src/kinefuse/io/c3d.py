@@ -25,15 +25,18 @@ Conventions:
 
 Every rejection is a :class:`~kinefuse.model.spec.SpecError` with a one-line message that starts with the path.
 A file that ezc3d cannot read, or that ends before the last frame its header announces (ezc3d silently reads
-what is there), is ``"<path>: not a readable C3D file (<reason>)"``. Known limit: ezc3d 1.7 can crash the
-process (segmentation fault) on some files whose parameter section has corrupted bytes; no Python code can
-catch that.
+what is there), is ``"<path>: not a readable C3D file (<reason>)"``. ezc3d 1.7 crashes the process
+(segmentation fault) or hangs on some files whose parameter section has corrupted bytes: a parameter with more
+dimensions than it has room for, an entry pointing outside the section, analog data without ``ANALOG:SCALE``
+or ``ANALOG:OFFSET``. So the parameter section is walked here first (:func:`_parameter_fault`), and a file whose
+entries do not hold together is rejected with that one-line error before ezc3d sees it.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,6 +98,12 @@ def read_c3d(path: str | os.PathLike[str], lab_axes: Sequence[str] | None = None
     if size == 0:
         raise _unreadable(where, "empty file")
     try:
+        fault = _parameter_fault(p, size)
+    except OSError as e:
+        raise SpecError(f"{where}: cannot read: {e.strerror}") from None
+    if fault is not None:
+        raise _unreadable(where, fault)
+    try:
         c3d = ezc3d.c3d(str(p))
     except Exception as e:  # noqa: BLE001  ezc3d raises RuntimeError, OSError, ValueError, ... on bad files
         raise _unreadable(where, _reason(e)) from None
@@ -144,6 +153,94 @@ def _number(value: Any) -> float | None:
         return None
     a = np.asarray(value, dtype=np.float64).ravel()
     return float(a[0]) if a.size else None
+
+
+def _parameter_fault(path: Path, size: int) -> str | None:
+    """Why the parameter section of the C3D file does not hold together, or ``None`` if it does.
+
+    The section (C3D format: it starts at the 512-byte block named by the header's first byte; its own 4-byte
+    header gives its length in blocks and the processor type, which sets the byte order) is a chain of group
+    and parameter entries, each ``name length, group id, name, offset to the next entry, content``. A
+    parameter's content is its data type (-1 char, 1 byte, 2 int16, 4 float), at most 7 dimensions, the data,
+    and a description. Every entry must lie inside the section, a parameter's content must end before the next
+    entry, each parameter must belong to a group the section defines, and analog samples (header word 3) need
+    ``ANALOG:SCALE`` and ``ANALOG:OFFSET``."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+        if len(head) < 512:
+            return "shorter than the 512-byte C3D header"
+        if head[1] != 0x50:
+            return "no C3D key (0x50) in the second byte of the header"
+        if head[0] < 2:
+            return f"its header puts the parameter section at block {head[0]}"
+        start = (head[0] - 1) * 512
+        f.seek(start)
+        section = f.read(4)
+        if len(section) < 4:
+            return "its parameter section starts past the end of the file"
+        nblocks, proc = section[2], section[3]
+        if proc not in (84, 85, 86):  # Intel, DEC, MIPS
+            return f"unknown processor type {proc} in the parameter section"
+        if start + 512 * nblocks > size:
+            return "its parameter section runs past the end of the file"
+        section += f.read(512 * nblocks - 4)
+    order = ">" if proc == 86 else "<"
+    end = len(section)
+    pos = 4
+    groups: dict[int, str] = {}
+    params: list[tuple[int, str]] = []
+    while pos + 2 <= end:
+        nlen, gid = struct.unpack_from("bb", section, pos)
+        if nlen == 0:
+            break
+        at = start + pos
+        off_pos = pos + 2 + abs(nlen)
+        if off_pos + 2 > end:
+            return f"the entry at byte {at} runs past the parameter section"
+        name = section[pos + 2 : off_pos].decode("latin-1").upper()
+        (offset,) = struct.unpack_from(order + "h", section, off_pos)
+        body = off_pos + 2
+        stop = min(end, end if offset == 0 else off_pos + offset)  # where the entry's content must end
+        if gid == -128:  # (a group's id is 1-127, stored negated)
+            return f"the entry at byte {at} has group id -128"
+        if gid < 0:
+            if body + 1 > stop or body + 1 + section[body] > stop:
+                return f"the group entry at byte {at} runs past the next entry or the parameter section"
+            if -gid in groups:
+                return f"group {-gid} is defined twice (byte {at})"
+            groups[-gid] = name
+        elif gid > 0:
+            if body + 2 > end:
+                return f"the parameter entry at byte {at} runs past the parameter section"
+            (dtype,) = struct.unpack_from("b", section, body)
+            ndims = section[body + 1]
+            if dtype not in (-1, 1, 2, 4):
+                return f"the parameter entry at byte {at} has data type {dtype}"
+            if ndims > 7:
+                return f"the parameter entry at byte {at} has {ndims} dimensions (at most 7)"
+            count = math.prod(section[body + 2 : body + 2 + ndims])
+            desc = body + 2 + ndims + count * abs(dtype)  # the description's length byte
+            if desc + 1 > stop or desc + 1 + section[desc] > stop:
+                return f"the parameter entry at byte {at} runs past the next entry or the parameter section"
+            params.append((gid, name))
+        else:
+            return f"the entry at byte {at} belongs to group 0"
+        if offset == 0:
+            break
+        if not pos < off_pos + offset <= end:
+            return f"the entry at byte {at} points outside the parameter section"
+        pos = off_pos + offset
+    orphans = sorted({g for g, _ in params} - set(groups))
+    if orphans:
+        return f"parameters of undefined group(s) {', '.join(map(str, orphans))}"
+    (analog,) = struct.unpack_from(order + "H", head, 4)
+    if analog:
+        ids = [g for g, n in groups.items() if n == "ANALOG"]
+        have = {n for g, n in params if g in ids}
+        missing = [n for n in ("SCALE", "OFFSET") if n not in have]
+        if missing:
+            return f"analog samples but no {' or '.join('ANALOG:' + m for m in missing)}"
+    return None
 
 
 def _declared_frames(path: Path, params: Any) -> int | None:
