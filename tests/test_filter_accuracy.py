@@ -175,6 +175,17 @@ def test_parameters_wait_for_a_frame_that_determines_every_coordinate():
 FEW_MARKERS = ("LASI", "RASI", "RTHI", "RKNE", "LTHI", "LKNE", "C7", "CLAV")
 
 
+def few_markers_first(model, sim) -> Recording:
+    """``sim``'s recording with only :data:`FEW_MARKERS` in its first second (every other reading missing)."""
+    rec = sim.recording
+    values = np.array(rec.values)
+    early = rec.time < 1.0
+    for s in model.sensors:
+        if s.name not in FEW_MARKERS:
+            values[np.ix_(early, [rec.columns.index(c) for c in s.columns])] = np.nan
+    return Recording(rec.time, rec.columns, values, "few markers first")
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_error_bars_are_honest_before_the_calibration_starts(seed):
     """Simulated fullbody (60 Hz, 2 s, placements and segment sizes drawn from their 1-2 cm priors, 5 mm
@@ -190,16 +201,10 @@ def test_error_bars_are_honest_before_the_calibration_starts(seed):
     0.33 on average (seed 1)."""
     model = load_model("fullbody")
     sim = simulate(model, SimOptions(duration=2.0, rate=60.0, seed=seed))
-    rec = sim.recording
-    early = rec.time < 1.0
-    readings = []
-    for s in model.sensors:
-        v = rec.values[:, [rec.columns.index(c) for c in s.columns]].copy()
-        if s.name not in FEW_MARKERS:
-            v[early] = np.nan
-        readings.append(v)
+    rec = few_markers_first(model, sim)
+    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
     out = run_filter(model.body, model.sensors, rec.time, readings, EstimationOptions())
-    k0 = int(np.sum(early))
+    k0 = int(np.sum(rec.time < 1.0))
     assert out.started_frame == k0 and out.events == ()
     n = model.body.ncoords
     seen = [i for i, name in enumerate(out.names[:n]) if name.startswith(("pelvis", "thigh", "torso"))]

@@ -220,22 +220,15 @@ def test_smoother_keeps_the_considered_weighting_before_the_calibration_starts()
     placements' prior uncertainty, and the error bars stay honest there and after. Measured (seed 1; seed 2 in
     brackets): error / std RMS over the pelvis, torso and thigh coordinates of the first second 1.39 (1.70);
     every coordinate from 0.5 s after the start 1.15 (1.14). About 8 s."""
-    from test_filter_accuracy import FEW_MARKERS
+    from test_filter_accuracy import few_markers_first
 
-    from kinefuse.io.recording import Recording
     from kinefuse.sensors import load_model
     from kinefuse.sim.simulate import SimOptions, simulate
 
     model = load_model("fullbody")
     sim = simulate(model, SimOptions(duration=2.0, rate=60.0, seed=1))
-    rec = sim.recording
-    early = rec.time < 1.0
-    values = np.array(rec.values)
-    for s in model.sensors:
-        if s.name not in FEW_MARKERS:
-            values[np.ix_(early, [rec.columns.index(c) for c in s.columns])] = np.nan
-    res = estimate(model, Recording(rec.time, rec.columns, values, "few markers first"), method="smoother")
-    k0 = int(early.sum())
+    res = estimate(model, few_markers_first(model, sim), method="smoother")
+    k0 = int(np.sum(sim.time < 1.0))
     assert res.output.started_frame == k0
     names = list(model.body.coord_names)
 

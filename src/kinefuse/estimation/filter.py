@@ -300,9 +300,10 @@ def run_filter(
                     rejected[sensors[i].name] += 1
                 # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
                 all_rejected = all_rejected + 1 if frame.m <= m_all / 2 else 0
-            if not started and frame.m and layout.nparams:
-                frame = considered(frame, X, P[layout.beta, layout.beta], D)
-                initial = None  # (the gate's residuals are not decorrelated)
+            if not started:
+                frame, at_x = considered(frame, X, P[layout.beta, layout.beta], D)
+                if at_x is not None:  # (the gate's residuals are not decorrelated; these are)
+                    initial = at_x
             X_lin = X  # where the posterior information is evaluated (the prediction, by default)
             P_pred = P
             at_prediction = options.information_at == "prediction" and not reinit
@@ -342,10 +343,12 @@ def run_filter(
                 X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
                 frame = _Frame(layout, present, started)  # every reading: the gate judged them by the lost state
+                at_x = None
                 if not started:
-                    frame = considered(frame, X, P[layout.beta, layout.beta], D)
+                    frame, at_x = considered(frame, X, P[layout.beta, layout.beta], D)
                 P_pred = P
-                res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance)
+                res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance,
+                                 initial=at_x)
                 X_lin = res.X
                 bad_run, reinit, recovered, last_reinit, all_rejected = 0, False, False, k, 0
             if options.information_at == "optimum" or reinit_now or frame.m == 0:
@@ -451,26 +454,32 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
     return kept, (r[keep], H[keep], HP[keep]), dropped
 
 
-def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray | None = None) -> _Frame:
+def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray | None = None
+               ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray] | None]:
     """The frame, while the parameters are held at their prior, with their uncertainty considered: its
     readings' whitened noise covariance becomes ``C = I + H_β P_ββ H_βᵀ + A Aᵀ`` (``H_β`` the readings'
     Jacobian in the parameters and ``A = ∂r/∂α + H D`` that of the held combinations, both at ``X``), and
     ``measure`` is decorrelated by the Cholesky factor of ``C``. This is each frame's marginal likelihood
     with the parameters integrated out at their prior, as a Schmidt ("consider") filter has it, except that
     the placements' errors, which are the same in every frame, are taken as independent between frames: the
-    state does not carry its correlation with them while they are held. A frame without readings, or a
-    model without parameters, is returned as it is."""
+    state does not carry its correlation with them while they are held. Also returns the new frame's
+    ``measure(X)``, from the same evaluation (``None``, and the frame as it is, for a frame without readings or
+    a model without parameters)."""
     L = frame.layout
     if not frame.m or not L.nparams:
-        return frame
+        return frame, None
     full = _Frame(L, frame.present, True)
-    _, H = full.measure(X)
+    r, H = full.measure(X)
     Hb = H[:, L.beta]
     C = Hb @ P_beta @ Hb.T + np.eye(frame.m)
     if L.G.shape[1]:
         A = full.alpha_jacobian(X) + (H @ D if D is not None and D.shape[1] else 0.0)
         C += A @ A.T
-    return _Frame(L, frame.present, False, np.linalg.cholesky(C))
+    W = np.linalg.cholesky(C)
+    Hx = H.copy()
+    Hx[:, L.beta] = 0.0  # the held parameters take no step
+    return _Frame(L, frame.present, False, W), (solve_triangular(W, r, lower=True),
+                                               solve_triangular(W, Hx, lower=True))
 
 
 def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):

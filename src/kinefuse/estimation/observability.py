@@ -149,17 +149,12 @@ def _split_along(G: np.ndarray, E: np.ndarray, tol: float = 1e-6) -> tuple[np.nd
 
 
 def gyroscope_bias_directions(sensors: tuple[Sensor, ...], params: ParamIndex) -> np.ndarray:
-    """The whitened directions (``m_p x k``) that move one estimated gyroscope bias component and nothing else."""
-    cols = []
-    for i, own, pidx in params.sensor_slices:
-        if sensors[i].kind != "gyro":
-            continue
-        for j, k in zip(own, pidx):
-            if sensors[i].param_names[j].startswith("bias."):
-                e = np.zeros(len(params.names))
-                e[k] = 1.0
-                cols.append(np.linalg.solve(params.factor, e) if params.factor is not None else e / params.std[k])
-    return np.stack(cols, 1) if cols else np.zeros((len(params.names), 0))
+    """The whitened directions (``m_p x k``) that move one estimated gyroscope bias component and nothing else:
+    ``L⁻¹ e_k`` for each such parameter ``k`` (``L`` the prior's factor, :meth:`ParamIndex.whiten`)."""
+    idx = [k for i, own, pidx in params.sensor_slices if sensors[i].kind == "gyro"
+           for j, k in zip(own, pidx) if sensors[i].param_names[j].startswith("bias.")]
+    E = np.eye(len(params.names))[:, idx]
+    return E / params.std[:, None] if params.factor is None else np.linalg.solve(params.factor, E)
 
 
 def coordinate_rank(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 5, seed: int = 1,

@@ -82,7 +82,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
         frames = []
         for k, tr in enumerate(trace):
             frame = _Frame(layout, [(i, readings[i][k]) for i in tr.used], tr.use_params)
-            frames.append(frame if tr.use_params else considered(frame, tr.X, P_beta))
+            frames.append(frame if tr.use_params else considered(frame, tr.X, P_beta)[0])
         ctx = _Context(layout, time, trace, frames, options, params_prior)
         changes: list[float] = []
         for _ in range(passes):
