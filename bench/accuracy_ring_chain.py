@@ -87,9 +87,12 @@ def mapping_text(imu: str, kinds: tuple[str, ...], offset: float, start: float) 
 
 
 def field_from_imus(imu: str) -> np.ndarray:
-    """The magnetic field in the world, from the IMU readings alone: its norm and dip are the means over the
+    """The magnetic field in the world, from the IMU readings alone: its norm and dip are the medians over the
     trial and the IMUs of |m| and of the angle between m and the accelerometer's (mostly gravity's) up; its
-    heading is arbitrary (+y)."""
+    heading is arbitrary (+y). Medians, not means: in the disturbed first and last seconds the angle reads up
+    to 140 deg off. Over 5-58 s the IMUs' own medians are 155.3-163.9 deg from up; the median over everything is
+    159.7 deg, within 4.6 deg of each, but the mean is 151.8 deg, 3.5-12.1 deg off, beyond the model's
+    ``dip_tolerance`` (0.15 rad, 8.6 deg) for three of them."""
     names, v = read_table(DATA / f"imu_{imu}.csv")
     norms, cosines = [], []
     for k in range(1, 6):
@@ -97,7 +100,7 @@ def field_from_imus(imu: str) -> np.ndarray:
         m = v[:, [names.index(f"seg{k}_mag_{c}") for c in "xyz"]]
         norms.append(np.linalg.norm(m, axis=1))
         cosines.append(np.sum(a * m, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(m, axis=1))
-    norm, dip = float(np.mean(norms)), float(np.arcsin(-np.mean(cosines)))
+    norm, dip = float(np.median(np.concatenate(norms))), float(np.arcsin(-np.median(np.concatenate(cosines))))
     return norm * np.array([0.0, np.cos(dip), -np.sin(dip)])
 
 

@@ -25,13 +25,24 @@ from test_imu_estimation import ring_chain  # (tests/ is on sys.path under pytes
 BIAS_STD = 0.2
 
 
+def _white_noise_magnetometers(spec: dict) -> list[dict]:
+    """The spec's magnetometers with the model file's settings for the real trial's disturbed field taken off:
+    its noise of 0.3 (here 0.1), its screening tolerances (this field is undisturbed) and its bias and gain
+    priors (each test sets its own)."""
+    mags = [s for s in spec["sensors"] if s["type"] == "magnetometer"]
+    for s in mags:
+        for key in ("norm_tolerance", "dip_tolerance", "bias_std", "gain_std"):
+            s.pop(key, None)
+        s["noise"] = 0.1
+    return mags
+
+
 def test_magnetometer_hard_iron_bias_is_estimated():
     spec = copy.deepcopy(ring_chain(("acc", "gyr", "mag")).raw)
-    mags = [s for s in spec["sensors"] if s["type"] == "magnetometer"]
+    mags = _white_noise_magnetometers(spec)
     assert len(mags) == 5
     for s in mags:
         s["bias_std"] = BIAS_STD
-        s["noise"] = 0.1  # (the model file's noise is for the real trial's disturbed field)
     model = load_model(spec)
     sim = simulate(model, SimOptions(duration=8.0, rate=40.0, seed=5, motion="random"))
     res = estimate(model, sim.recording)
@@ -48,11 +59,10 @@ def test_magnetometer_hard_iron_bias_is_estimated():
 
 def test_magnetometer_gain_is_estimated():
     spec = copy.deepcopy(ring_chain(("acc", "gyr", "mag")).raw)
-    mags = [s for s in spec["sensors"] if s["type"] == "magnetometer"]
+    mags = _white_noise_magnetometers(spec)
     for s in mags:
         s["bias_std"] = BIAS_STD
         s["gain_std"] = 0.2
-        s["noise"] = 0.1
     model = load_model(spec)
     sim = simulate(model, SimOptions(duration=8.0, rate=40.0, seed=5, motion="random"))
     res = estimate(model, sim.recording)

@@ -125,6 +125,7 @@ class Result:
         summary["status"] = {s: o.status.count(s) for s in sorted(set(o.status))}
         summary["events"] = list(o.events)
         summary["rejected"] = {k: v for k, v in o.rejected.items() if v}
+        summary["disturbed"] = {k: v for k, v in o.disturbed.items() if v}
         summary["warnings"] = list(self.notes) + list(o.warnings)
         return summary
 

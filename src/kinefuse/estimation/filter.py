@@ -2,7 +2,10 @@
 
 The posterior information uses the measurement Jacobian at the prediction by default, at the optimum
 (eq. 14 as written) with ``information_at = "optimum"``; see :class:`.options.EstimationOptions`.
-Readings whose normalised innovation exceeds a chi-square gate are rejected and counted.
+Readings whose normalised innovation exceeds a chi-square gate are rejected and counted. Before that, sensors
+with a physical check of their own (:meth:`~kinefuse.sensors.base.Sensor.disturbed`: a magnetometer's norm and
+dip tolerances) leave out the readings it finds implausible at the prediction, or, in a frame solved from the
+prior, at that frame's solution, which is then solved again without them (:func:`_rescreen`); counted too.
 
 ``run_filter(body, sensors, time, readings, options)`` is a function of immutable inputs; the carry
 (``X``, ``P``) is explicit in the loop. Readings are one ``(T, dim)`` array per sensor with NaN where missing:
@@ -70,6 +73,7 @@ class FilterOutput:
     events: tuple[dict, ...] = field(default_factory=tuple)
     rejected: dict[str, int] = field(default_factory=dict)  # sensor -> readings rejected as outliers
     final: tuple[np.ndarray, np.ndarray] | None = None  # (X, P) at the last frame (state coordinates)
+    disturbed: dict[str, int] = field(default_factory=dict)  # sensor -> readings left out by its own check
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,6 +277,8 @@ def run_filter(
         last_reinit = -(10**9)
         all_rejected = 0  # consecutive frames with at least half of their readings rejected
         rejected = {s.name: 0 for s in sensors}
+        screened = [i for i, s in enumerate(sensors) if s.screens_readings]  # sensors with a physical check
+        disturbed = {s.name: 0 for s in sensors}
         # the chi-square quantile 1 - p, computed as the survival quantile: exact for tiny p, infinite for p = 0
         gates = {d: float(chdtri(d, options.outlier_probability)) for d in {s.tangent_dim for s in sensors}}
         good = (X0, P0)
@@ -285,7 +291,10 @@ def run_filter(
                 dt = time[k] - time[k - 1]
                 X, P = predict(layout, X, P, dt, jerk_var, beta_rate if started else None)
                 D = predict_rows(layout, D, dt)
-            present = [(i, readings[i][k]) for i in range(len(sensors)) if present_mask[i][k]]
+            every = present = [(i, readings[i][k]) for i in range(len(sensors)) if present_mask[i][k]]
+            left_out: list[int] = []  # sensors whose reading this frame failed its physical check
+            if screened and not reinit:  # judged at the prediction (a solve from the prior is judged after it)
+                present, left_out = _screen(layout, X, present, screened)
             frame = _Frame(layout, present, started)
             if not started and present and determines_coordinates(layout, frame, X):
                 started, started_frame = True, k
@@ -311,6 +320,10 @@ def run_filter(
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
                                  covariance_at_prediction=at_prediction, linearise_last_step=at_prediction)
                 ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
+                if ok and reinit_now and screened:
+                    res, frame, left_out = _rescreen(layout, X, P, D, res, frame, started, screened, iters,
+                                                     options.step_tolerance)
+                    ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
             except np.linalg.LinAlgError:
                 res, ok = None, False
             if res is not None and frame.m:
@@ -342,13 +355,17 @@ def run_filter(
                 events.append({"frame": k, "time": float(time[k]), "event": "divergence", "reason": why})
                 X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
-                frame = _Frame(layout, present, started)  # every reading: the gate judged them by the lost state
+                frame = _Frame(layout, every, started)  # every reading: the gate judged them by the lost state
                 at_x = None
                 if not started:
                     frame, at_x = considered(frame, X, P[layout.beta, layout.beta], D)
                 P_pred = P
-                res = map_update(X, P, frame.measure, max(options.max_iterations, 50), options.step_tolerance,
-                                 initial=at_x)
+                iters = max(options.max_iterations, 50)
+                res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=at_x)
+                left_out = []
+                if screened:
+                    res, frame, left_out = _rescreen(layout, X, P, D, res, frame, started, screened, iters,
+                                                     options.step_tolerance)
                 X_lin = res.X
                 bad_run, reinit, recovered, last_reinit, all_rejected = 0, False, False, k, 0
             if options.information_at == "optimum" or reinit_now or frame.m == 0:
@@ -361,6 +378,8 @@ def run_filter(
             if trace is not None:
                 trace.append(FrameTrace(tuple(i for i, _ in frame.present), frame.use_params, diverged,
                                         tuple(flipped), X.copy()))
+            for i in left_out:
+                disturbed[sensors[i].name] += 1
             iterations[k] = res.iterations
             status.append(res.status.name)
             nis[k], dof[k] = res.nis, frame.m
@@ -379,6 +398,10 @@ def run_filter(
     res_sq = {key: float(v) for key, v in zip(keys, acc_res)}
     res_n = {key: int(v) for key, v in zip(keys, acc_n)}
     inn_sq = {key: float(v) for key, v in zip(keys, acc_inn)}
+    for name, count in disturbed.items():
+        if count:
+            warnings.append(f"{name}: {count} reading(s) left out as disturbed (beyond the sensor's norm or dip "
+                            "tolerance at the predicted orientation)")
     for name, count in rejected.items():
         if count:
             warnings.append(f"{name}: {count} reading(s) rejected as outliers (normalised innovation beyond the "
@@ -387,7 +410,7 @@ def run_filter(
         warnings.append("no frame's readings determined every coordinate: the parameters were never estimated")
     return FilterOutput(time, names, mean, std, layout, iterations, tuple(status), nis, dof, res_sq, res_n,
                         inn_sq, started_frame, seconds, ball_cov, tuple(warnings), tuple(events), rejected,
-                        (X, P))
+                        (X, P), disturbed)
 
 
 def ball_blocks(body: Body) -> dict[str, np.ndarray]:
@@ -480,6 +503,40 @@ def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray |
     Hx[:, L.beta] = 0.0  # the held parameters take no step
     return _Frame(L, frame.present, False, W), (solve_triangular(W, r, lower=True),
                                                solve_triangular(W, Hx, lower=True))
+
+
+def _screen(layout: StateLayout, X: np.ndarray, present: list[tuple[int, np.ndarray]], screened: list[int]
+            ) -> tuple[list[tuple[int, np.ndarray]], list[int]]:
+    """``present`` without the readings that their sensor's physical check (:meth:`Sensor.disturbed`) finds
+    implausible at the state ``X``, and the sensors of those left out."""
+    todo = [i for i, _ in present if i in screened]
+    if not todo:
+        return present, []
+    q, qd, qdd, beta = layout.split(X)
+    p = layout.parameters(beta)
+    kin = forward(layout.body, q, qd, qdd, layout.offsets(p), columns=False)
+    own = layout.sensor_params(p)
+    kept, out = [], []
+    for i, z in present:
+        if i in todo and layout.sensors[i].disturbed(layout.body, kin, own[i], z):
+            out.append(i)
+        else:
+            kept.append((i, z))
+    return kept, out
+
+
+def _rescreen(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, res, frame: _Frame,
+              started: bool, screened: list[int], iters: int, tolerance: float):
+    """A frame solved from the prior (``res``, from ``X, P``), whose readings could not be screened before
+    (:func:`_screen` needs an orientation): they are judged at its solution, and if any is implausible the frame
+    is solved again without them. Returns ``(res, frame, sensors left out)``."""
+    kept, out = _screen(layout, res.X, frame.present, screened)
+    if not out:
+        return res, frame, out
+    frame, initial = _Frame(layout, kept, started), None
+    if not started:
+        frame, initial = considered(frame, X, P[layout.beta, layout.beta], D)
+    return map_update(X, P, frame.measure, iters, tolerance, initial=initial), frame, out
 
 
 def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):

@@ -12,7 +12,7 @@ has moved; along combinations that the readings determine only through curvature
 wrist centre against the marker's lever), those linearisations bias the parameters and the filter drifts
 (``bench/accuracy_hand_lever.py``). Relinearising every frame at one trajectory removes that bias.
 
-What the filter decided is kept: the readings it rejected as outliers stay rejected, the parameters are held
+What the filter decided is kept: the readings it rejected as outliers or left out as disturbed stay out, the parameters are held
 until its start-up frame, its re-initialisations break the kinematic chain (the parameters carry through).
 Exponential-map coordinates are smoothed in a continuous representation (the filter's Grassia flips undone)
 and flipped back for reporting.
@@ -118,7 +118,8 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
     # iterations: the filter's LM iterations per frame (the smoother's passes are in `events`)
     return FilterOutput(time, names, mean, std, layout, flt.iterations, status, fwd.nis, fwd.dof,
                         res_sq, res_n, fwd.innovation_sq, flt.started_frame, seconds, ball_cov,
-                        tuple(warnings), events, dict(flt.rejected), (fwd.X[-1].copy(), fwd.P[-1].copy()))
+                        tuple(warnings), events, dict(flt.rejected), (fwd.X[-1].copy(), fwd.P[-1].copy()),
+                        dict(flt.disturbed))
 
 
 # --------------------------------------------------------------------------------------------- internals

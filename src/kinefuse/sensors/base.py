@@ -114,6 +114,18 @@ class Sensor:
     def whiten(self, r: np.ndarray) -> np.ndarray:
         return r / self.noise
 
+    @property
+    def screens_readings(self) -> bool:
+        """Whether :meth:`disturbed` can say yes (the filter skips the check otherwise)."""
+        return False
+
+    def disturbed(self, body: Body, kin: Kinematics, params: np.ndarray, z: np.ndarray) -> bool:
+        """Whether the reading ``z`` is physically implausible at the kinematics ``kin`` and parameters
+        ``params``, by a check of the sensor's own that does not use the noise model (a magnetometer inside a
+        disturbed field: :class:`~kinefuse.sensors.magnetometer.Magnetometer`). The filter leaves such readings
+        out of the frame. By default no reading is."""
+        return False
+
     def jacobian(
         self, body: Body, state: FrameState, kin: Kinematics, params: np.ndarray, z: np.ndarray | None = None
     ) -> Jacobian:
