@@ -47,3 +47,18 @@ def test_imus_alone():
         assert rows[seg][0] < 2.5, rows
     assert rows["seg2"][0] < 6.0, rows
     assert rows["seg2"][2] > rows["seg2"][0]
+
+
+def test_imus_with_magnetometers_in_a_disturbed_field():
+    # The chain lies at rest in a disturbed field for its first ~3 s (120 readings per IMU; the field's angle to
+    # the vertical reads 15-140 deg off at IMUs 1-4). measured: 2.21 / 1.03 / 1.69 / 1.16 deg, with 95-108
+    # readings of each of those magnetometers left out. Without the model's tolerances, bias and gain (as the
+    # model file was before): 8.23 / 11.94 / 12.11 / 108.32 deg, seg5's hinge turned by the disturbed start.
+    rows, facts = _rows("imu-mag")
+    for seg in ("seg3", "seg4", "seg5"):
+        assert rows[seg][0] < 2.5, rows
+    assert rows["seg2"][0] < 3.5, rows
+    left_out = {w.split(":")[0]: int(w.split(":")[1].split()[0]) for w in facts["warnings"]
+                if "left out as disturbed" in w}
+    for k in (1, 2, 3, 4):
+        assert 60 <= left_out.get(f"imu{k}_mag", 0) <= 200, left_out
