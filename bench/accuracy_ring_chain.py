@@ -1,12 +1,12 @@
 """Joint angles of the ring_chain mechanical chain from IMUs and/or markers, against the optical segment orientations.
 
-    python bench/accuracy_ring_chain.py [--imu rigid|nonrigid] [--sensors imu|imu-mag|imu-markers|markers]
+    python bench/accuracy_ring_chain.py [--imu rigid|nonrigid] [--sensors imu|imu-mag|imu-markers|markers|all]
         [--method filter|smoother] [--start S] [--duration S] [--skip S] [--time-offset S] [--by-time]
         [key=value ...]
 
 The model is ``docs/models/ring_chain.toml`` (priors from arm.xml only), kept to the sensors of ``--sensors``:
 ``imu`` = accelerometers + gyroscopes, ``imu-mag`` adds the magnetometers, ``imu-markers`` = accelerometers,
-gyroscopes and the 20 optical markers, ``markers`` = the markers alone. The readings come through a mapping file
+gyroscopes and the 20 optical markers, ``markers`` = the markers alone, ``all`` = every sensor. The readings come through a mapping file
 written to a temporary folder (FORMATS.md "Foreign recordings"): the IMU file at 40 Hz and ``omc.csv`` at 30 Hz
 keep their own clocks, and the estimator uses every reading at its own time.
 
@@ -48,7 +48,7 @@ MODEL = ROOT / "docs" / "models" / "ring_chain.toml"
 DATA = ROOT.parent / "shared" / "data" / "ring_chain" / "trial1"
 HINGES = {"seg3": 0, "seg4": 1, "seg5": 2}  # hinge segment -> axis index (x, y, z)
 SENSORS = {"imu": ("acc", "gyr"), "imu-mag": ("acc", "gyr", "mag"), "imu-markers": ("acc", "gyr", "marker"),
-           "markers": ("marker",)}
+           "markers": ("marker",), "all": ("acc", "gyr", "mag", "marker")}
 
 
 def read_table(path: Path) -> tuple[list[str], np.ndarray]:
