@@ -6,9 +6,9 @@
 
 The model is ``docs/models/ring_chain.toml`` (priors from arm.xml only), kept to the sensors of ``--sensors``:
 ``imu`` = accelerometers + gyroscopes, ``imu-mag`` adds the magnetometers, ``imu-markers`` = accelerometers,
-gyroscopes and the 20 optical markers, ``markers`` = the markers alone, ``all`` = every sensor. The readings come through a mapping file
-written to a temporary folder (FORMATS.md "Foreign recordings"): the IMU file at 40 Hz and ``omc.csv`` at 30 Hz
-keep their own clocks, and the estimator uses every reading at its own time.
+gyroscopes and the 20 optical markers, ``markers`` = the markers alone, ``all`` = every sensor. The readings
+come through a mapping file written to a temporary folder (FORMATS.md "Foreign recordings"): the IMU file at
+40 Hz and ``omc.csv`` at 30 Hz keep their own clocks, and the estimator uses every reading at its own time.
 
 Synchronisation: the IMU clock lags the optical one by ``--time-offset`` (default 0.015 s, added to the IMU
 times). It was measured as the shift that best matches the gyroscope readings to the angular velocity of the
