@@ -62,3 +62,19 @@ def test_imus_with_magnetometers_in_a_disturbed_field():
                 if "left out as disturbed" in w}
     for k in (1, 2, 3, 4):
         assert 60 <= left_out.get(f"imu{k}_mag", 0) <= 200, left_out
+
+
+def test_imus_alone_with_the_imu_config():
+    # docs/configs/ring_chain_imu.toml (jerk_std 500 instead of the model's 1000). measured: 2.82 / 1.65 / 0.95 /
+    # 1.92 deg over 5-20 s (the model's 1000: 4.39 at the spherical joint, test_imus_alone); the whole trial 2.53 /
+    # 1.00 / 0.77 / 1.93
+    from kinefuse.api import load_options
+    from kinefuse.sensors import load_model
+
+    config = ROOT / "docs" / "configs" / "ring_chain_imu.toml"
+    options = load_options(load_model(ROOT / "docs" / "models" / "ring_chain.toml"), config)
+    assert options.jerk_std == 500.0
+    rows, _ = _rows("imu", jerk_std=options.jerk_std)
+    for seg in ("seg3", "seg4", "seg5"):
+        assert rows[seg][0] < 2.3, rows
+    assert rows["seg2"][0] < 3.3, rows
