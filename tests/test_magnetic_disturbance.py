@@ -159,10 +159,10 @@ def test_leaving_them_out_keeps_the_estimate_and_its_error_bars(runs):
     assert ratio < 1.1 * ratio_clean, (ratio, ratio_clean)
 
 
-def test_tolerances_are_checked_in_the_spec():
+def test_bad_tolerances_and_gains_are_spec_errors():
     spec = copy.deepcopy(ring_chain(("acc", "gyr", "mag")).raw)
     mag = next(s for s in spec["sensors"] if s["type"] == "magnetometer")
-    for key, bad in (("norm_tolerance", -0.1), ("dip_tolerance", 0.0), ("dip_tolerance", "wide")):
+    for key, bad in (("norm_tolerance", -0.1), ("dip_tolerance", 0.0), ("dip_tolerance", "wide"), ("gain", 0.0)):
         broken = copy.deepcopy(spec)
         next(s for s in broken["sensors"] if s["name"] == mag["name"])[key] = bad
         with pytest.raises(SpecError, match=key):

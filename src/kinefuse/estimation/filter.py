@@ -277,7 +277,7 @@ def run_filter(
         last_reinit = -(10**9)
         all_rejected = 0  # consecutive frames with at least half of their readings rejected
         rejected = {s.name: 0 for s in sensors}
-        screened = [i for i, s in enumerate(sensors) if s.screens_readings]  # sensors with a physical check
+        screened = frozenset(i for i, s in enumerate(sensors) if s.screens_readings)  # with a physical check
         disturbed = {s.name: 0 for s in sensors}
         # the chi-square quantile 1 - p, computed as the survival quantile: exact for tiny p, infinite for p = 0
         gates = {d: float(chdtri(d, options.outlier_probability)) for d in {s.tangent_dim for s in sensors}}
@@ -355,7 +355,8 @@ def run_filter(
                 events.append({"frame": k, "time": float(time[k]), "event": "divergence", "reason": why})
                 X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
-                frame = _Frame(layout, every, started)  # every reading: the gate judged them by the lost state
+                frame = _Frame(layout, every, started)  # every reading: the gate and the screening judged them
+                # by the lost state
                 at_x = None
                 if not started:
                     frame, at_x = considered(frame, X, P[layout.beta, layout.beta], D)
@@ -505,12 +506,11 @@ def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray |
                                                solve_triangular(W, Hx, lower=True))
 
 
-def _screen(layout: StateLayout, X: np.ndarray, present: list[tuple[int, np.ndarray]], screened: list[int]
+def _screen(layout: StateLayout, X: np.ndarray, present: list[tuple[int, np.ndarray]], screened: frozenset[int]
             ) -> tuple[list[tuple[int, np.ndarray]], list[int]]:
     """``present`` without the readings that their sensor's physical check (:meth:`Sensor.disturbed`) finds
     implausible at the state ``X``, and the sensors of those left out."""
-    todo = [i for i, _ in present if i in screened]
-    if not todo:
+    if not any(i in screened for i, _ in present):
         return present, []
     q, qd, qdd, beta = layout.split(X)
     p = layout.parameters(beta)
@@ -518,7 +518,7 @@ def _screen(layout: StateLayout, X: np.ndarray, present: list[tuple[int, np.ndar
     own = layout.sensor_params(p)
     kept, out = [], []
     for i, z in present:
-        if i in todo and layout.sensors[i].disturbed(layout.body, kin, own[i], z):
+        if i in screened and layout.sensors[i].disturbed(layout.body, kin, own[i], z):
             out.append(i)
         else:
             kept.append((i, z))
@@ -526,7 +526,7 @@ def _screen(layout: StateLayout, X: np.ndarray, present: list[tuple[int, np.ndar
 
 
 def _rescreen(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, res, frame: _Frame,
-              started: bool, screened: list[int], iters: int, tolerance: float):
+              started: bool, screened: frozenset[int], iters: int, tolerance: float):
     """A frame solved from the prior (``res``, from ``X, P``), whose readings could not be screened before
     (:func:`_screen` needs an orientation): they are judged at its solution, and if any is implausible the frame
     is solved again without them. Returns ``(res, frame, sensors left out)``."""

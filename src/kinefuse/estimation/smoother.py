@@ -12,8 +12,9 @@ has moved; along combinations that the readings determine only through curvature
 wrist centre against the marker's lever), those linearisations bias the parameters and the filter drifts
 (``bench/accuracy_hand_lever.py``). Relinearising every frame at one trajectory removes that bias.
 
-What the filter decided is kept: the readings it rejected as outliers or left out as disturbed stay out, the parameters are held
-until its start-up frame, its re-initialisations break the kinematic chain (the parameters carry through).
+What the filter decided is kept: the readings it rejected as outliers or left out as disturbed stay out, the
+parameters are held until its start-up frame, its re-initialisations break the kinematic chain (the parameters
+carry through).
 Exponential-map coordinates are smoothed in a continuous representation (the filter's Grassia flips undone)
 and flipped back for reporting.
 
