@@ -1,7 +1,7 @@
 """Accuracy and consistency of the filter on the built-in fullbody model from markers only (simulated).
 
     python bench/accuracy_fullbody.py [--duration 20] [--rate 60] [--seed 1] [--no-miscalibration] [--model fullbody]
-                                       [--method filter|smoother] [--held-at-truth]
+                                       [--method filter|smoother] [--held-at-truth] [key=value ...]
 
 Prints, per rotational coordinate, the RMSE over the second half (deg) and error/std, the marker-placement
 error of the prior and of the final estimate, and the parameters whose error/std exceeds 2. This is the
@@ -15,8 +15,11 @@ import argparse
 import numpy as np
 
 from kinefuse.api import estimate
+from kinefuse.estimation.options import EstimationOptions
 from kinefuse.sensors import load_model
 from kinefuse.sim.simulate import SimOptions, simulate
+
+from common import option_value  # (bench/, the script's folder, is on sys.path)
 
 
 def main() -> None:
@@ -30,14 +33,16 @@ def main() -> None:
                     help="set the combinations no data can determine (held at their prior) to their true values: "
                          "what is left is the estimator's own error")
     ap.add_argument("--model", default="fullbody", help="built-in name or TOML (a variant of fullbody)")
+    ap.add_argument("overrides", nargs="*", help="EstimationOptions overrides, key=value (the filter and smoother)")
     a = ap.parse_args()
+    opts = EstimationOptions(**{k: option_value(v) for k, v in (o.split("=", 1) for o in a.overrides)})
     model = load_model(a.model)
     sim = simulate(model, SimOptions(duration=a.duration, rate=a.rate, seed=a.seed,
                                      miscalibrate=not a.no_miscalibration))
     if a.held_at_truth:
         res = _held_at_truth(model, sim, a.method)
     else:
-        res = estimate(model, sim.recording, method=a.method)
+        res = estimate(model, sim.recording, method=a.method, options=opts)
     truth = lambda n: sim.truth[:, sim.truth_columns.index(n)]  # noqa: E731
     late = sim.time >= sim.time[-1] / 2
     body = model.body

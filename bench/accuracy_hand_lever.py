@@ -7,7 +7,9 @@ and reported std (mm, mrad) of FIN's lever, the wrist centre and the wrist angle
 the second half. ``key=value`` pairs are EstimationOptions overrides (e.g. ``max_iterations=1``).
 Measured on 2026-12-14 (seed 1, 20 s, 60 Hz): FIN.position.x drifts to +38 mm with a reported std of 2.4 mm
 (error/std 13) at 5 mm noise, +20 mm at 1 mm noise, -8 mm at 0.01 mm; with the wrist centre known (offset_std 0)
-there is no drift (error/std 0.3).
+there is no drift (error/std 0.3). With ``parameter_jacobian_at_prediction=0.7`` (an experimental option, see
+kinefuse.estimation.options) it is -0.0 mm, error/std 0.23 (seeds 2-5: 0.2-1.5); with 1.0 (the prediction's
+Jacobian alone) -16 mm, as the EKF (``max_iterations=1``).
 """
 
 from __future__ import annotations

@@ -150,6 +150,14 @@ class _Frame:
         self._alpha: dict[bytes, np.ndarray] = {}
         self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
         self.plan = stack_plan(layout.sensors, layout.params, [i for i, _ in present])
+        self._anchor: tuple[float, np.ndarray] | None = None  # (w, the parameters' columns at the prediction)
+
+    def anchor(self, weight: float, H_prediction: np.ndarray) -> None:
+        """From now on ``measure`` gives the parameters' columns as ``weight`` times those of
+        ``H_prediction`` (this frame's whitened Jacobian at the prediction) plus ``1 − weight`` times the
+        iterate's (the option ``parameter_jacobian_at_prediction``)."""
+        if weight > 0 and self.use_params and self.layout.nparams:
+            self._anchor = (weight, weight * H_prediction[:, self.layout.beta])
 
     def alpha_jacobian(self, X: np.ndarray) -> np.ndarray:
         """Whitened ``∂r/∂α`` (m x g): the Jacobian of the unobservable combinations (cached by ``measure``)."""
@@ -195,6 +203,9 @@ class _Frame:
         if len(self._alpha) >= 256:  # a frame's LM makes at most max_iterations + 1 evaluations
             self._alpha.pop(next(iter(self._alpha)))
         self._alpha[X.tobytes()] = Ha
+        if self._anchor is not None:
+            w, wH = self._anchor
+            H[:, L.beta] = wH + (1.0 - w) * H[:, L.beta]
         return r, H
 
 
@@ -314,6 +325,9 @@ def run_filter(
                 if at_x is not None:  # (the gate's residuals are not decorrelated; these are)
                     initial = at_x
             X_lin = X  # where the posterior information is evaluated (the prediction, by default)
+            if options.parameter_jacobian_at_prediction > 0 and frame.use_params and frame.m and not reinit_now:
+                frame.anchor(options.parameter_jacobian_at_prediction,
+                             initial[1] if initial is not None else frame.measure(X)[1])
             P_pred = P
             at_prediction = options.information_at == "prediction" and not reinit
             try:

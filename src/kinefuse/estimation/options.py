@@ -46,6 +46,18 @@ class EstimationOptions:
     joint centres along the limb): on simulated fullbody data 47 of 159 parameters ended with error/std > 2
     with "optimum", 26 with "prediction", and the placements improved (8.1 mm from 10.6) instead of
     worsening (11.7 mm); on the arm with pose sensors the two agree"""
+    parameter_jacobian_at_prediction: float = 0.0
+    """experimental, off by default (0): in every Levenberg-Marquardt iteration of the filter after the
+    calibration has started, the Jacobian's parameter columns are ``w H_β(X̃) + (1 − w) H_β(X_i)``, this
+    weight ``w`` on the prediction's and the rest on the iterate's (the coordinates' columns are always the
+    iterate's; frames solved from the prior and the smoother use the iterate's). Along parameter combinations
+    that a frame determines only through curvature (a one-marker hand: the wrist centre against the marker's
+    lever), the iterate's Jacobian is correlated with the frame's own noise and the filter drifts one way
+    (``bench/accuracy_hand_lever.py``: +38 mm in 20 s, error/std 13), the prediction's neglects the curvature and
+    it drifts the other (-16 mm); 0.7 cancels the two there (-0.4 mm, error/std 0.3; seeds 2-5 0.2-1.5, 1 and
+    10 mm noise 1.6 and 0.4) and on simulated fullbody leaves 15 of 159 parameters with error/std > 2 instead of
+    27, the placements 4.4 mm from 10.6 instead of 8.1, with 3.97 LM iterations per frame instead of 3.01. The
+    weight that cancels depends on the model: no theory gives it yet, so it is not the default"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
@@ -79,6 +91,9 @@ class EstimationOptions:
             raise SpecError(f"estimation option calibration: must be all, sensors or off, got {self.calibration!r}")
         if self.observability not in OBSERVABILITY:
             raise SpecError(f"estimation option observability: must be frame, bias or window, got {self.observability!r}")
+        if not 0.0 <= self.parameter_jacobian_at_prediction <= 1.0:
+            raise SpecError("estimation option parameter_jacobian_at_prediction: must be between 0 and 1, got "
+                            f"{self.parameter_jacobian_at_prediction!r}")
 
 
 _INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes"}
@@ -115,6 +130,10 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
             values[key] = value
         elif key in ("offset_drift", "sensor_drift"):
             values[key] = number(w, table, key, nonneg=True)
+        elif key == "parameter_jacobian_at_prediction":
+            values[key] = number(w, table, key, nonneg=True)
+            if values[key] > 1:
+                raise w.err(key, f"must be between 0 and 1, got {value!r}")
         elif key == "outlier_probability":
             values[key] = number(w, table, key, nonneg=True)
             if values[key] >= 1:
