@@ -150,7 +150,7 @@ class _Frame:
         self._alpha: dict[bytes, np.ndarray] = {}
         self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
         self.plan = stack_plan(layout.sensors, layout.params, [i for i, _ in present])
-        self._anchor: tuple[float, np.ndarray] | None = None  # (w, the parameters' columns at the prediction)
+        self._anchor: tuple[float, np.ndarray] | None = None  # (w, w times the parameters' columns at the prediction)
 
     def anchor(self, weight: float, H_prediction: np.ndarray) -> None:
         """From now on ``measure`` gives the parameters' columns as ``weight`` times those of
