@@ -333,11 +333,11 @@ def run_filter(
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
                                  covariance_at_prediction=at_prediction, linearise_last_step=at_prediction)
-                ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
+                ok = _healthy(res)
                 if ok and reinit_now and screened:
                     res, frame, left_out = _rescreen(layout, X, P, D, res, frame, started, screened, iters,
                                                      options.step_tolerance)
-                    ok = bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
+                    ok = _healthy(res)
             except np.linalg.LinAlgError:
                 res, ok = None, False
             if res is not None and frame.m:
@@ -369,11 +369,8 @@ def run_filter(
                 events.append({"frame": k, "time": float(time[k]), "event": "divergence", "reason": why})
                 X, P = _reinitialise(layout, good[0], good[1], X0, P0)
                 D[: 3 * n] = 0.0
-                frame = _Frame(layout, every, started)  # every reading: the gate and the screening judged them
-                # by the lost state
-                at_x = None
-                if not started:
-                    frame, at_x = considered(frame, X, P[layout.beta, layout.beta], D)
+                # every reading: the gate and the screening judged them by the lost state
+                frame, at_x = _from_prior(layout, every, started, X, P, D)
                 P_pred = P
                 iters = max(options.max_iterations, 50)
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=at_x)
@@ -547,10 +544,21 @@ def _rescreen(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, 
     kept, out = _screen(layout, res.X, frame.present, screened)
     if not out:
         return res, frame, out
-    frame, initial = _Frame(layout, kept, started), None
-    if not started:
-        frame, initial = considered(frame, X, P[layout.beta, layout.beta], D)
+    frame, initial = _from_prior(layout, kept, started, X, P, D)
     return map_update(X, P, frame.measure, iters, tolerance, initial=initial), frame, out
+
+
+def _from_prior(layout: StateLayout, present: list[tuple[int, np.ndarray]], started: bool, X: np.ndarray,
+                P: np.ndarray, D: np.ndarray) -> tuple[_Frame, tuple[np.ndarray, np.ndarray] | None]:
+    """The frame of ``present`` to be solved from ``X, P`` without a gate, :func:`considered` before the
+    calibration starts, and its ``measure(X)`` where that already made it (else None)."""
+    frame = _Frame(layout, present, started)
+    return (frame, None) if started else considered(frame, X, P[layout.beta, layout.beta], D)
+
+
+def _healthy(res) -> bool:
+    """An LM result whose covariance diagonal is positive and whose estimate is finite."""
+    return bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
 
 
 def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):
