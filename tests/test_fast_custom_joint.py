@@ -123,6 +123,29 @@ def test_planned_kinematics_equal_the_joint_by_joint_reference(monkeypatch, name
 
 
 @pytest.mark.parametrize("name", BODIES)
+def test_kinematics_without_rates_equal_those_of_the_full_call(monkeypatch, name):
+    """``forward(..., rates=False)`` (the filter's path for frames whose sensors read no rate: markers, poses,
+    orientations, magnetometers, goniometers) gives the full call's rotations, positions and columns h and u, to
+    1e-12, one frame and many, through the plan and joint by joint (NaN input takes that path); the rates are
+    None, and the rate-free columns do not depend on the rates."""
+    body = _body(name)
+    rng = np.random.default_rng(11)
+    n = body.ncoords
+    for shape in ((), (4,)):
+        q, qd, qdd = rng.normal(size=(3,) + shape + (n,))
+        offsets = body.offsets + rng.normal(size=shape + body.offsets.shape) * 0.02
+        full = forward(body, q, qd, qdd, offsets, columns=True)
+        for lean in (forward(body, q, None, None, offsets, columns=True, rates=False),
+                     forward(body, q, -qd, 3 * qdd, offsets, columns=True, rates=False),
+                     _general(monkeypatch, body, q, None, None, offsets, columns=True, rates=False)):
+            _compare(lean, full, ("R", "p", "h", "u"))
+            assert all(getattr(lean, f) is None for f in ("v", "a", "w", "dw", "hd", "hdd", "ud", "udd"))
+        bare = forward(body, q, None, None, offsets, rates=False)
+        _compare(bare, full, ("R", "p"))
+        assert bare.h is None and bare.u is None
+
+
+@pytest.mark.parametrize("name", BODIES)
 def test_local_jets_equal_joint_jet(name):
     body = _body(name)
     rng = np.random.default_rng(7)
@@ -234,8 +257,9 @@ def test_derivatives_are_the_function_orders(f):
 
 
 def test_rodrigues_coefficients_in_one_pass_equal_abc():
-    """``rotations._abc_jet`` (all nine coefficients of the exp-map joints in one Horner pass) gives exactly
-    ``_abc``'s values, in the series range, beyond it and at its edge."""
+    """``rotations._abc_jet`` (all nine coefficients of the exp-map joints in one Horner pass) and ``_abc0``
+    (the three values, for the kinematics without rates) give exactly ``_abc``'s values, in the series range,
+    beyond it and at its edge."""
     from kinefuse.model import rotations as rot
     rng = np.random.default_rng(3)
     s = np.concatenate([rng.uniform(0, 1, 40) ** 4, rng.uniform(0, 40, 40), [0.0, 1.0, np.nextafter(1.0, 0), 1e-30]])
@@ -244,3 +268,5 @@ def test_rodrigues_coefficients_in_one_pass_equal_abc():
         for d in range(3):
             for c, ref in enumerate(rot._abc(ss, d)):
                 np.testing.assert_array_equal(table[d, c], ref)
+        for c, ref in enumerate(rot._abc(ss)):
+            np.testing.assert_array_equal(rot._abc0(ss)[c], ref)

@@ -182,10 +182,12 @@ def test_vectorised_prediction_equals_single_frames():
 
 
 def test_evaluate_many_equals_one_sensor_at_a_time():
-    """The vectorised group evaluation (markers) and the default loop give each sensor's own residual and
-    Jacobian blocks, stacked."""
+    """The vectorised group evaluations (markers, goniometers) and the default loop give each sensor's own
+    residual and Jacobian blocks, stacked; a type that reads no rate gives the same from the kinematics without
+    rates (the filter's path for its frames)."""
     state = state_for("random", 7)
     kin = state.kinematics(BODY)
+    lean = forward(BODY, state.q, None, None, state.offsets, columns=True, rates=False)
     rng = np.random.default_rng(7)
     by_type = {}
     for s in MODEL.sensors:
@@ -194,6 +196,15 @@ def test_evaluate_many_equals_one_sensor_at_a_time():
         params = [_params(s, 7) for s in group]
         zs = [s.add_noise(s.predict(BODY, kin, p), rng.normal(0, 0.1, s.tangent_dim)) for s, p in zip(group, params)]
         r, blocks, own = cls.evaluate_many(group, BODY, state, kin, params, zs)
+        if not any(s_.reads_rates for s_ in group):
+            r2, blocks2, own2 = cls.evaluate_many(group, BODY, state, lean, params, zs)
+            np.testing.assert_allclose(r2, r, rtol=0, atol=1e-12)
+            for b in blocks:
+                assert (blocks2[b] is None) == (blocks[b] is None)
+                if blocks[b] is not None:
+                    np.testing.assert_allclose(blocks2[b], blocks[b], rtol=0, atol=1e-12, err_msg=f"{cls} {b}")
+            np.testing.assert_allclose(np.array([np.asarray(o) for o in own2]), np.array([np.asarray(o) for o in own]),
+                                       rtol=0, atol=1e-12)
         start = 0
         for s, p, z, Jp in zip(group, params, zs, own):
             rows = slice(start, start + s.tangent_dim)

@@ -25,9 +25,10 @@ class StackPlan:
     present: tuple[int, ...]  # the sensors, in row order
     m: int  # residual rows
     # per sensor type: (type, its sensors' indices, their rows, ((member, rows, own idx, p idx) of those with
-    # estimated parameters))
-    groups: tuple[tuple[type, tuple[int, ...], np.ndarray, tuple[tuple[int, slice, np.ndarray, np.ndarray], ...]],
-                  ...]
+    # estimated parameters), the same flattened: one entry per element of H_p they set, as index arrays
+    # (row of r, column of H_p, member, row within the member's block, column of its own block))
+    groups: tuple[tuple[type, tuple[int, ...], np.ndarray, tuple[tuple[int, slice, np.ndarray, np.ndarray], ...],
+                        tuple[np.ndarray, ...]], ...]
 
 
 def stack_plan(sensors: tuple[Sensor, ...], params: ParamIndex, present: list[int]) -> StackPlan:
@@ -42,7 +43,10 @@ def stack_plan(sensors: tuple[Sensor, ...], params: ParamIndex, present: list[in
     for cls, members in groups.items():
         rows = np.concatenate([np.arange(sl.start, sl.stop) for _, sl in members])
         owned = tuple((b, sl) + own_of[i] for b, (i, sl) in enumerate(members) if i in own_of)
-        out.append((cls, tuple(i for i, _ in members), rows, owned))
+        flat = [(sl.start + j, pc, b, j, oc) for b, sl, o, pidx in owned for j in range(sl.stop - sl.start)
+                for oc, pc in zip(o, pidx)]
+        out.append((cls, tuple(i for i, _ in members), rows, owned,
+                    tuple(np.array(c, dtype=np.intp) for c in zip(*flat)) if flat else ()))
     return StackPlan(tuple(present), start, tuple(out))
 
 
@@ -59,7 +63,7 @@ def stack(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, present: 
     r = np.empty(plan.m)
     Hx = np.zeros((plan.m, 3 * n))
     Hp = np.zeros((plan.m, len(params.names)))
-    for cls, idx, rows, owned in plan.groups:
+    for cls, idx, rows, owned, flat in plan.groups:
         z = [zs[i] for i in idx] if zs is not None else [z for _, z in present]
         rg, blocks, own = cls.evaluate_many([sensors[i] for i in idx], body, state, kin,
                                             [sensor_params[i] for i in idx], z)
@@ -70,7 +74,12 @@ def stack(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, present: 
         if with_params and len(params.names):
             if blocks["offset"] is not None and m_o:
                 Hp[rows, :m_o] = blocks["offset"][:, params.offset_flat]
-            for b, sl, o, pidx in owned:
-                if own[b] is not None:
-                    Hp[sl, pidx] = own[b][:, o]
+            if isinstance(own, np.ndarray):  # every member's own block, of one shape: one gather
+                if flat:
+                    rr, cc, bb, jj, oo = flat
+                    Hp[rr, cc] = own[bb, jj, oo]
+            else:
+                for b, sl, o, pidx in owned:
+                    if own[b] is not None:
+                        Hp[sl, pidx] = own[b][:, o]
     return r, Hx, Hp

@@ -36,7 +36,7 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
-from .assemble import stack, stack_plan
+from .assemble import StackPlan, stack, stack_plan
 from .layout import StateLayout, build_params
 from .observability import (coordinate_rank, describe, gyroscope_bias_directions, readable_combinations,
                             release_by_dynamics, unobservable_basis)
@@ -148,8 +148,7 @@ class _Frame:
             start += d
         self.m = start
         self._alpha: dict[bytes, np.ndarray] = {}
-        self.noise = np.concatenate([layout.sensors[i].noise for i, _ in present]) if present else np.zeros(0)
-        self.plan = stack_plan(layout.sensors, layout.params, [i for i, _ in present])
+        self.plan, self.noise, self.rates = _frame_statics(layout, tuple(i for i, _ in present))
         self._anchor: tuple[float, np.ndarray] | None = None  # (w, w times the parameters' columns at the prediction)
 
     def anchor(self, weight: float, H_prediction: np.ndarray) -> None:
@@ -184,17 +183,17 @@ class _Frame:
         q, qd, qdd, beta = L.split(X)
         p = L.parameters(beta)
         offsets = L.offsets(p)
-        kin = forward(L.body, q, qd, qdd, offsets, columns=True)
+        kin = forward(L.body, q, qd, qdd, offsets, columns=True, rates=self.rates)
         state = FrameState(q, qd, qdd, offsets)
         r, Hx, Hp = stack(L.body, L.sensors, L.params, self.present, L.sensor_params(p), state, kin,
                           self.use_params, self.plan)
         H = np.zeros((self.m, L.size))
-        H[:, : 3 * L.n] = Hx
+        inv = 1.0 / self.noise[:, None]
+        np.multiply(Hx, inv, out=H[:, : 3 * L.n])
         r /= self.noise
-        H /= self.noise[:, None]
         Ha = np.zeros((self.m, L.G.shape[1]))
         if self.use_params and L.nparams:
-            Hp /= self.noise[:, None]
+            Hp *= inv
             H[:, L.beta] = Hp @ L.T
             Ha = Hp @ L.T_alpha
         if self.whiten is not None:
@@ -207,6 +206,22 @@ class _Frame:
             w, wH = self._anchor
             H[:, L.beta] = wH + (1.0 - w) * H[:, L.beta]
         return r, H
+
+
+def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> tuple[StackPlan, np.ndarray, bool]:
+    """What a frame of the sensors ``ids`` needs that does not depend on the readings: the stack plan, the
+    readings' noise stds and whether the kinematics need rates (cached on the layout: most frames of a trial
+    have the same sensors)."""
+    cache = layout.__dict__.setdefault("_frame_statics", {})
+    out = cache.get(ids)
+    if out is None:
+        if len(cache) >= 256:
+            cache.pop(next(iter(cache)))
+        noise = np.concatenate([layout.sensors[i].noise for i in ids]) if ids else np.zeros(0)
+        noise.setflags(write=False)
+        out = cache[ids] = (stack_plan(layout.sensors, layout.params, list(ids)), noise,
+                            any(layout.sensors[i].reads_rates for i in ids))  # else the kinematics skip them
+    return out
 
 
 def residual_groups(sensor: Sensor) -> list[tuple[str, slice]]:
@@ -525,7 +540,8 @@ def _screen(layout: StateLayout, X: np.ndarray, present: list[tuple[int, np.ndar
         return present, []
     q, qd, qdd, beta = layout.split(X)
     p = layout.parameters(beta)
-    kin = forward(layout.body, q, qd, qdd, layout.offsets(p), columns=False)
+    rates = any(layout.sensors[i].reads_rates for i, _ in present if i in screened)
+    kin = forward(layout.body, q, qd, qdd, layout.offsets(p), rates=rates)
     own = layout.sensor_params(p)
     kept, out = [], []
     for i, z in present:

@@ -61,6 +61,7 @@ class Body:
     coord_translational: np.ndarray = field(init=False)  # (n,) bool
     chain_coords: np.ndarray = field(init=False)  # (S, n) bool: coordinate moves segment
     chain_segments: np.ndarray = field(init=False)  # (S, S) bool: [k, m] m is k or an ancestor of k
+    parent_index: np.ndarray = field(init=False)  # (S,) each segment's parent, -1 for the roots
     frame_R: np.ndarray = field(init=False)  # (S, 3, 3) exp(frame)
     up: np.ndarray = field(init=False)  # (3,) unit vertical, opposite to gravity (Z when gravity is 0)
 
@@ -93,6 +94,7 @@ class Body:
             ("coord_translational", np.array(trans, dtype=bool)),
             ("chain_coords", chain_coords),
             ("chain_segments", chain_seg),
+            ("parent_index", np.array([seg.parent for seg in self.segments], dtype=np.intp)),
             ("frame_R", _ro(rot.exp(np.array([s.frame for s in self.segments]).reshape(S, 3)))),
             ("up", _ro(up)),
         ):

@@ -298,18 +298,21 @@ def mv(M: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def local_jets(body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, columns: bool = False,
-               general: bool = False) -> Local:
+               general: bool = False, rates: bool = True) -> Local:
     """Every joint of ``body`` at ``q, qd, qdd`` (``(..., n)``), in its joint frame (see :class:`Local`).
 
-    ``general``: every joint by :meth:`.joints.Joint.jet`, no plan (the reference)."""
+    ``general``: every joint by :meth:`.joints.Joint.jet`, no plan (the reference). ``rates=False``: the
+    rotations, translations and (with ``columns``) the rows ``S`` and ``T`` only; ``wv`` is None, ``tv`` holds
+    ``t`` alone and the rate rows of ``rows`` stay zero (``qd``, ``qdd`` are not read by the plan)."""
     batch = q.shape[:-1]
     S, n = body.nsegments, body.ncoords
     J = np.empty(batch + (S, 3, 3))
     J[...] = _I3
-    wv = np.zeros(batch + (2, S, 3))
-    tv = np.zeros(batch + (3, S, 3))
-    w, dw = wv[..., 0, :, :], wv[..., 1, :, :]
-    t, td, tdd = tv[..., 0, :, :], tv[..., 1, :, :], tv[..., 2, :, :]
+    wv = np.zeros(batch + (2, S, 3)) if rates else None
+    tv = np.zeros(batch + ((3 if rates else 1), S, 3))
+    w, dw = (wv[..., 0, :, :], wv[..., 1, :, :]) if rates else (None, None)
+    t = tv[..., 0, :, :]
+    td, tdd = (tv[..., 1, :, :], tv[..., 2, :, :]) if rates else (None, None)
     if columns:
         rows = np.zeros(batch + (6, n, 3))
         Sr, Sdr, Sddr, Tr, Tdr, Tddr = (rows[..., i, :, :] for i in range(6))
@@ -333,8 +336,9 @@ def local_jets(body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, columns: bo
         qk, qdk, qddk = q[..., sl], qd[..., sl], qdd[..., sl]
         Jk, Sk, Sdk, Sddk = joint.jet(qk, qdk, qddk)
         J[..., k, :, :] = Jk
-        w[..., k, :] = rot.matvec(Sk, qdk)
-        dw[..., k, :] = rot.matvec(Sk, qddk) + rot.matvec(Sdk, qdk)
+        if rates:
+            w[..., k, :] = rot.matvec(Sk, qdk)
+            dw[..., k, :] = rot.matvec(Sk, qddk) + rot.matvec(Sdk, qdk)
         if columns:
             Sr[..., sl, :] = np.swapaxes(Sk, -1, -2)
             Sdr[..., sl, :] = np.swapaxes(Sdk, -1, -2)
@@ -342,14 +346,17 @@ def local_jets(body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, columns: bo
         if joint.type != "free" and joint.has_translation:
             tq, Tq, Tdq, Tddq = joint.translation_jet(qk, qdk, qddk)
             t[..., k, :] = tq
-            td[..., k, :] = rot.matvec(Tq, qdk)
-            tdd[..., k, :] = rot.matvec(Tq, qddk) + rot.matvec(Tdq, qdk)
+            if rates:
+                td[..., k, :] = rot.matvec(Tq, qdk)
+                tdd[..., k, :] = rot.matvec(Tq, qddk) + rot.matvec(Tdq, qdk)
             if columns:
                 Tr[..., sl, :] = np.swapaxes(Tq, -1, -2)
                 Tdr[..., sl, :] = np.swapaxes(Tdq, -1, -2)
                 Tddr[..., sl, :] = np.swapaxes(Tddq, -1, -2)
     for k, c in free:  # the translation along the parent frame's axes: t = (tx, ty, tz), T = I
-        t[..., k, :], td[..., k, :], tdd[..., k, :] = q[..., c:c + 3], qd[..., c:c + 3], qdd[..., c:c + 3]
+        t[..., k, :] = q[..., c:c + 3]
+        if rates:
+            td[..., k, :], tdd[..., k, :] = qd[..., c:c + 3], qdd[..., c:c + 3]
         if columns:
             Tr[..., c:c + 3, :] = _I3
     return Local(J, wv, tv, rows)
@@ -357,17 +364,16 @@ def local_jets(body, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, columns: bo
 
 def _rotations(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
     """The rotation slots of every planned joint (see the module docstring); ``rows``: ``(..., 3, n, 3)``, S, S',
-    S'' rows to add to, or None."""
+    S'' rows to add to, or None. ``wv_out`` None: the rotations and the S rows only (no rates)."""
     batch = q.shape[:-1]
     if not p.rows:  # no driven rotation: the fixed turns alone (the rates stay zero)
         if len(p.tail_rows):
             J_out[..., p.segs[p.tail_rows], :, :] = p.tail
         return
     columns = rows is not None
-    x, xd, xdd = q[..., p.coord], qd[..., p.coord], qdd[..., p.coord]
-    f0, f1, f2, f3 = _values(p.slope, p.intercept, p.nonlinear, x, q, columns)
-    phid = (f1 * xd)[..., None]
-    phidd = (f1 * xdd if f2 is None else f2 * xd * xd + f1 * xdd)[..., None]
+    rates = wv_out is not None
+    x = q[..., p.coord]
+    f0, f1, f2, f3 = _values(p.slope, p.intercept, p.nonlinear, x, q, columns and rates)
     half = np.sin(0.5 * f0)
     E = _I3 + np.sin(f0)[..., None, None] * p.K + (2.0 * half * half)[..., None, None] * p.K2
     # the axes, slot by slot: s_i = J_{<i} a_i, J_{<i+1} = J_{<i} E_i
@@ -388,6 +394,13 @@ def _rotations(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
         J[..., p.tail_rows, :, :] = J[..., p.tail_rows, :, :] @ p.tail
     J_out[..., p.segs, :, :] = J
     s = np.concatenate(axes, -2) if len(axes) > 1 else axes[0]  # (..., G, 3)
+    if not rates:
+        if columns:
+            rows[..., 0, :, :] += p.scatter @ (f1[..., None] * s)
+        return
+    xd, xdd = qd[..., p.coord], qdd[..., p.coord]
+    phid = (f1 * xd)[..., None]
+    phidd = (f1 * xdd if f2 is None else f2 * xd * xd + f1 * xdd)[..., None]
     # ω_{<i} and α_{<i} (the turning of slot i's axis), all slots at once
     ws = s * phid
     w_before = p.before @ ws
@@ -408,9 +421,16 @@ def _rotations(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
 
 def _exp_map(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
     """The exponential-map joints, batched: ``J = exp(r)``, ``S = Jl(r)`` (with ``S'``, ``S''``), ``ω = S r'``,
-    ``α = S r'' + S' r'``; ``rows``: ``(..., 3, n, 3)``, S, S', S'' rows to set, or None."""
+    ``α = S r'' + S' r'``; ``rows``: ``(..., 3, n, 3)``, S, S', S'' rows to set, or None. ``wv_out`` None:
+    ``J`` and the S rows only."""
     pad = lambda x: np.concatenate([x, np.zeros(x.shape[:-1] + (1,))], -1)[..., p.ex_index]  # noqa: E731
-    r, rd, rdd = pad(q), pad(qd), pad(qdd)  # (..., B, 3)
+    r = pad(q)  # (..., B, 3)
+    if wv_out is None:
+        J_out[..., p.ex_segs, :, :], S0 = rot.exp_left_jacobian(r)
+        if rows is not None:
+            rows[..., 0, p.ex_coord, :] = np.swapaxes(S0, -1, -2)[..., p.ex_joint, p.ex_comp, :]
+        return
+    rd, rdd = pad(qd), pad(qdd)
     J_out[..., p.ex_segs, :, :], S0, S1, S2 = rot.exp_left_jacobian_jet(r, rd, rdd)
     wv_out[..., 0, p.ex_segs, :] = mv(S0, rd)
     wv_out[..., 1, p.ex_segs, :] = mv(S0, rdd) + mv(S1, rd)
@@ -421,13 +441,21 @@ def _exp_map(p: JointPlan, q, qd, qdd, J_out, wv_out, rows) -> None:
 
 def _translations(p: JointPlan, q, qd, qdd, tv_out, rows) -> None:
     """``t = Σ f_i(θ_c) b_i`` of every planned custom joint and its rates into ``tv_out`` (``(..., 3, S, 3)``);
-    ``rows``: ``(..., 3, n, 3)``, T, T', T'' rows to add to, or None."""
+    ``rows``: ``(..., 3, n, 3)``, T, T', T'' rows to add to, or None. ``tv_out`` with one slot (``(..., 1, S,
+    3)``): ``t`` and the T rows only (no rates)."""
     tv_out[..., 0, p.tr_segs, :] = p.tr_const
     if not len(p.tr_coord):
         return
-    x, xd, xdd = q[..., p.tr_coord], qd[..., p.tr_coord], qdd[..., p.tr_coord]
-    f0, f1, f2, f3 = _values(p.tr_slope, p.tr_intercept, p.tr_nonlinear, x, q, rows is not None)
+    x = q[..., p.tr_coord]
+    rates = tv_out.shape[-3] == 3
+    f0, f1, f2, f3 = _values(p.tr_slope, p.tr_intercept, p.tr_nonlinear, x, q, rows is not None and rates)
     b = p.tr_axis
+    if not rates:
+        tv_out[..., 0, p.tr_segs, :] += p.tr_to_seg @ (f0[..., None] * b)
+        if rows is not None:
+            rows[..., 0, :, :] += p.tr_to_coord @ (f1[..., None] * b)
+        return
+    xd, xdd = qd[..., p.tr_coord], qdd[..., p.tr_coord]
     acc = f1 * xdd if f2 is None else f1 * xdd + f2 * xd * xd
     tv_out[..., p.tr_segs, :] += p.tr_to_seg @ (stack([f0, f1 * xd, acc], -2)[..., None] * b)
     if rows is not None:

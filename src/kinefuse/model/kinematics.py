@@ -34,17 +34,19 @@ _I3.setflags(write=False)
 
 @dataclass(frozen=True, eq=False)
 class Kinematics:
-    """World-frame kinematics of every segment; leading axes as the input coordinates'."""
+    """World-frame kinematics of every segment; leading axes as the input coordinates'. From
+    ``forward(..., rates=False)`` the rates (``v``, ``a``, ``w``, ``dw``, ``qd``, ``qdd`` and the columns'
+    derivatives) are None."""
 
     R: np.ndarray  # (..., S, 3, 3) R_world_segment
     p: np.ndarray  # (..., S, 3) segment origin (joint centre)
-    v: np.ndarray  # (..., S, 3) velocity of the origin
-    a: np.ndarray  # (..., S, 3) acceleration of the origin
-    w: np.ndarray  # (..., S, 3) angular velocity
-    dw: np.ndarray  # (..., S, 3) angular acceleration
+    v: np.ndarray | None  # (..., S, 3) velocity of the origin
+    a: np.ndarray | None  # (..., S, 3) acceleration of the origin
+    w: np.ndarray | None  # (..., S, 3) angular velocity
+    dw: np.ndarray | None  # (..., S, 3) angular acceleration
     q: np.ndarray  # (..., n) the coordinates, rates and accelerations it was computed from
-    qd: np.ndarray
-    qdd: np.ndarray
+    qd: np.ndarray | None
+    qdd: np.ndarray | None
     # Jacobian columns, or None when not requested: (..., n, 3) each
     h: np.ndarray | None = None
     hd: np.ndarray | None = None
@@ -66,10 +68,13 @@ def forward(
     qdd: np.ndarray | None = None,
     offsets: np.ndarray | None = None,
     columns: bool = False,
+    rates: bool = True,
 ) -> Kinematics:
     """Forward kinematics of ``body`` at coordinates ``q`` (``(..., n)``), rates ``qd`` and ``qdd``.
 
-    ``offsets``: joint offsets ``(..., S, 3)`` (default: the body's prior means).
+    ``offsets``: joint offsets ``(..., S, 3)`` (default: the body's prior means). ``rates=False``: positions
+    and rotations only (with ``columns``, ``h`` and ``u`` only); ``v``, ``a``, ``w``, ``dw`` and the columns'
+    time derivatives are None, and ``qd``, ``qdd`` are not read. The values computed are those of the full call.
 
     The joints are evaluated all at once (:func:`.jointplan.local_jets`). Only the rotations ``R_k`` are then
     composed segment by segment; every other quantity is a sum over the chain of per-segment terms
@@ -87,11 +92,12 @@ def forward(
     # joint-by-joint path and sums down the tree level by level.
     finite = math.isfinite(float(np.sum(q) + np.sum(qd) + np.sum(qdd) + np.sum(offsets)))
     st = _statics(body)
-    L = local_jets(body, q, qd, qdd, columns, general=not (USE_JOINT_PLAN and finite))
-    return _assemble(body, st, L, q, qd, qdd, offsets, columns, exact=not finite)
+    L = local_jets(body, q, qd, qdd, columns, general=not (USE_JOINT_PLAN and finite), rates=rates)
+    return _assemble(body, st, L, q, qd, qdd, offsets, columns, exact=not finite, rates=rates)
 
 
-def _assemble(body: Body, st: "_Statics", L, q, qd, qdd, offsets, columns: bool, exact: bool) -> Kinematics:
+def _assemble(body: Body, st: "_Statics", L, q, qd, qdd, offsets, columns: bool, exact: bool,
+              rates: bool = True) -> Kinematics:
     batch = q.shape[:-1]
     # rotations, segment by segment: R_k = R_l F_k J_k, R_P = R_l F_k
     I3 = _I3 if not batch else np.broadcast_to(_I3, batch + (3, 3))
@@ -113,6 +119,14 @@ def _assemble(body: Body, st: "_Statics", L, q, qd, qdd, offsets, columns: bool,
         RT = RP
     tree = (lambda x: _level_sum(st, x)) if exact else (lambda x: st.chain @ x)
     d = mv(Rl, offsets)
+    if not rates:
+        if st.any_translation:
+            d = d + mv(RT, L.tv[..., 0, :, :])
+        p = tree(d)
+        if not columns:
+            return Kinematics(R, p, None, None, None, None, q, None, None)
+        h, u = _split(_mv_stack(_column_frames(body, st, RP, Rl), L.rows[..., [0, 3], :, :]))
+        return Kinematics(R, p, None, None, None, None, q, None, None, h=h, u=u)
     if st.any_translation:
         t_w, td, tdd = _split(_mv_stack(RT, L.tv))
         d = d + t_w
@@ -224,9 +238,7 @@ def _columns(body: Body, st: _Statics, L, RP, Rl, Wl, Al):
     derivatives, ``ḣ = ω_l × h + R_P S'``, ``ḧ = (α_l × + ω_l × ω_l ×) h + 2 ω_l × R_P S' + R_P S''`` (the same
     for ``u``), with ``ω_l``, ``α_l`` those of the coordinate's parent segment."""
     cs = body.coord_segment
-    F = RP[..., cs, :, :]  # a free joint's translational coordinates (S = 0 there) take the parent's frame
-    if len(st.free_coords):
-        F[..., st.free_coords, :, :] = Rl[..., st.free_coord_segment, :, :]
+    F = _column_frames(body, st, RP, Rl)
     X = _mv_stack(F, L.rows)  # h, R S', R S'', u, R T', R T''
     Wc, Ac = Wl[..., cs, :, :], Al[..., cs, :, :]
     Y = _mv_stack(Wc, X[..., [0, 3, 1, 4], :, :])  # ω_l × (h, u, R S', R T')
@@ -237,9 +249,21 @@ def _columns(body: Body, st: _Statics, L, RP, Rl, Wl, Al):
             X[..., 3, :, :], first[..., 1, :, :], second[..., 1, :, :])
 
 
+def _column_frames(body: Body, st: _Statics, RP: np.ndarray, Rl: np.ndarray) -> np.ndarray:
+    """The world frame of each coordinate's axis rows: its joint frame ``R_P``, the parent's for a free joint's
+    translational coordinates (whose rotation rows are zero)."""
+    F = RP[..., body.coord_segment, :, :]
+    if len(st.free_coords):
+        F[..., st.free_coords, :, :] = Rl[..., st.free_coord_segment, :, :]
+    return F
+
+
 def point(kin: Kinematics, k: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World position, velocity and acceleration of the point ``s`` (``(..., 3)``, segment frame) on ``k``."""
+    """World position, velocity and acceleration of the point ``s`` (``(..., 3)``, segment frame) on ``k``
+    (the last two None for kinematics without rates)."""
     d = rot.matvec(kin.R[..., k, :, :], s)
+    if kin.v is None:
+        return kin.p[..., k, :] + d, None, None
     wk = kin.w[..., k, :]
     wd = rot.cross(wk, d)
     return (

@@ -288,6 +288,40 @@ def exp_left_jacobian_jet(
     return _left_jacobian_jet(r, rd, rdd)
 
 
+def _abc0(s: np.ndarray) -> np.ndarray:
+    """``(3, *s.shape)``: A, B, C of ``s``, the values of :func:`_abc` (the same series, in one Horner pass
+    for the three, and closed forms)."""
+    shape = s.shape
+    s = s.reshape(-1)
+    small = s < _SERIES_ANGLE**2
+    every = bool(np.all(small))
+    out = np.empty((3, s.size))
+    ss = s if every else s[small]
+    if ss.size:
+        acc = np.zeros((3, ss.size))
+        for col in _HORNER_TABLE[:3].T:
+            acc = acc * ss + col[:, None]
+        if every:
+            out = acc
+        else:
+            out[:, small] = acc
+    if not every:
+        t = np.sqrt(s[~small])
+        sn, cs = np.sin(t), np.cos(t)
+        out[:, ~small] = [sn / t, (1 - cs) / t**2, (t - sn) / t**3]
+    return out.reshape((3,) + shape)
+
+
+def exp_left_jacobian(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``exp(r)`` and ``Jl(r)`` of a stack of rotation vectors (``(..., 3)``, at least 2-d), sharing ``[r]x``
+    and the Rodrigues coefficients: what :func:`exp_left_jacobian_jet` gives first, without the rates."""
+    A, B, C = _abc0(np.einsum("...i,...i->...", r, r))
+    K = hat(r)
+    Q = K @ K
+    A, B, C = A[..., None, None], B[..., None, None], C[..., None, None]
+    return _I3 + A * K + B * Q, _I3 + B * K + C * Q
+
+
 def _left_jacobian_jet(r, rd, rdd):
     s0 = np.einsum("...i,...i->...", r, r)
     s1 = 2 * np.einsum("...i,...i->...", r, rd)

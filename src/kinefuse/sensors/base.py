@@ -115,6 +115,13 @@ class Sensor:
         return r / self.noise
 
     @property
+    def reads_rates(self) -> bool:
+        """Whether the model reads the coordinates' rates (a ``qd`` or ``qdd`` block: a gyroscope, an
+        accelerometer, or a user type with the default blocks). Frames without such a sensor get the kinematics
+        without velocities and accelerations (``forward(..., rates=False)``)."""
+        return "qd" in self.blocks or "qdd" in self.blocks
+
+    @property
     def screens_readings(self) -> bool:
         """Whether :meth:`disturbed` can say yes (the filter skips the check otherwise)."""
         return False
@@ -140,7 +147,8 @@ class Sensor:
         """Residuals and Jacobians of several sensors of this type in one frame, stacked in order.
 
         Returns ``(r, blocks, own)``: ``r`` (sum of tangent dims,), ``blocks[b]`` the stacked rows of block
-        ``b`` of q, qd, qdd, offset (None if no sensor touches it), and each sensor's ``params`` block.
+        ``b`` of q, qd, qdd, offset (None if no sensor touches it), and each sensor's ``params`` block (a list,
+        or one array ``(sensors, tangent dim, params)`` when every block has that shape: :class:`Marker`).
         This default loops; a type may override it with a vectorised version (see :class:`Marker`).
         """
         rs, own = [], []

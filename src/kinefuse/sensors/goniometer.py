@@ -30,6 +30,19 @@ class Goniometer(Sensor):
         return Jacobian(q=Hq, params=np.array([[state.q[self.coord], 1.0]]))
 
     @classmethod
+    def evaluate_many(cls, sensors, body, state, kin, params, zs):
+        """All goniometers of a frame at once (one row each): the values of :meth:`predict` and
+        :meth:`jacobian`, without a Python loop over the sensors."""
+        coord = np.array([s.coord for s in sensors], dtype=np.intp)
+        gb = np.array(params)  # (M, 2): gain, bias
+        q = state.q[coord]
+        r = np.array(zs).reshape(-1) - (gb[:, 0] * q + gb[:, 1])
+        Hq = np.zeros((len(sensors), body.ncoords))
+        Hq[np.arange(len(sensors)), coord] = gb[:, 0]
+        own = np.stack([q, np.ones_like(q)], -1)[:, None, :]  # (M, 1, 2)
+        return r, {"q": Hq, "qd": None, "qdd": None, "offset": None}, own
+
+    @classmethod
     def from_spec(cls, table, body, w):
         check_fields(cls, table, w, segment_required=False)
         joint = table.get("joint")

@@ -36,15 +36,21 @@ class Marker(Sensor):
         Rk = kin.R[seg]  # (M, 3, 3)
         x = kin.p[seg] + np.einsum("mij,mj->mi", Rk, pos)
         r = (np.array(zs) - x).reshape(-1)
-        c = kin.p[body.coord_segment]  # (n, 3)
-        J = np.cross(kin.h[None, :, :], x[:, None, :] - c[None, :, :]) + kin.u[None, :, :]  # (M, n, 3)
-        J *= body.chain_coords[seg][:, :, None]
-        Hq = np.swapaxes(J, 1, 2).reshape(-1, body.ncoords)
+        # ∂x/∂θ_j = h_j × (x − c_j) + u_j on the marker's chain, as (M, 3, n): component by component
+        rel = x[:, :, None] - kin.p[body.coord_segment].T[None]  # (M, 3, n)
+        h, u = kin.h.T, kin.u.T  # (3, n)
+        J = np.empty_like(rel)
+        J[:, 0] = h[1] * rel[:, 2] - h[2] * rel[:, 1] + u[0]
+        J[:, 1] = h[2] * rel[:, 0] - h[0] * rel[:, 2] + u[1]
+        J[:, 2] = h[0] * rel[:, 1] - h[1] * rel[:, 0] + u[2]
+        J *= body.chain_coords[seg][:, None, :]
+        Hq = J.reshape(-1, body.ncoords)
         S = body.nsegments
-        parents = np.array([sg.parent for sg in body.segments])
-        Rpar = np.where((parents >= 0)[:, None, None], kin.R[np.maximum(parents, 0)], np.eye(3))  # (S, 3, 3)
+        parents = body.parent_index
+        Rpar = kin.R[np.maximum(parents, 0)]  # (S, 3, 3), the identity for the roots
+        Rpar[parents < 0] = np.eye(3)
         Ho = body.chain_segments[seg][:, None, :, None] * np.swapaxes(Rpar, 0, 1)[None]  # (M, 3, S, 3)
-        return r, {"q": Hq, "qd": None, "qdd": None, "offset": Ho.reshape(-1, 3 * S)}, list(Rk)
+        return r, {"q": Hq, "qd": None, "qdd": None, "offset": Ho.reshape(-1, 3 * S)}, Rk
 
     @classmethod
     def from_spec(cls, table, body, w):
