@@ -130,8 +130,9 @@ def test_needs_the_posterior_at_the_prediction():
 
 
 def test_filter_same_estimates_fewer_evaluations(monkeypatch):
-    """The filter on simulated arm7 data (calibration on, outliers gated): estimates and stds as with every
-    step evaluated, residual statistics to second order, and fewer ``measure`` calls."""
+    """The filter on simulated arm7 data (calibration on, outliers gated), without ``stop_on_contraction``:
+    estimates and stds as with every step evaluated, residual statistics to second order, and fewer ``measure``
+    calls."""
     model = load_model("arm7")
     sim = simulate(model, SimOptions(duration=1.5, rate=100.0, seed=3))
     rec = sim.recording
@@ -144,10 +145,12 @@ def test_filter_same_estimates_fewer_evaluations(monkeypatch):
         return measure(self, X)
 
     monkeypatch.setattr(_Frame, "measure", counting)
+    update = kf_filter.map_update
+    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "stop_on_contraction": False}))
     lin = run_filter(model.body, model.sensors, rec.time, readings)
     n_lin, calls[0] = calls[0], 0
-    update = kf_filter.map_update
-    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "linearise_last_step": False}))
+    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "linearise_last_step": False,
+                                                                               "stop_on_contraction": False}))
     full = run_filter(model.body, model.sensors, rec.time, readings)
     n_full = calls[0]
     np.testing.assert_allclose(lin.mean, full.mean, rtol=0, atol=1e-9 * np.max(full.std))
@@ -157,3 +160,99 @@ def test_filter_same_estimates_fewer_evaluations(monkeypatch):
     assert n_full - n_lin >= 0.75 * T, (n_full, n_lin, T)  # about one evaluation per frame fewer
     for key, v in full.residual_sq.items():
         assert lin.residual_sq[key] == pytest.approx(v, rel=1e-3)
+
+
+# -------------------------------------------------------------------------------------------------------------
+# stop_on_contraction: the step is also the last when the one after it, extrapolated from the contraction of the
+# last two (s² / s_last), would be below the tolerance.
+
+
+def _pair(prob, x0, **kw):
+    base = dict(covariance_at_prediction=True, keep_log=True, linearise_last_step=True, **kw)
+    m_off, n_off = counted(prob.measure)
+    m_on, n_on = counted(prob.measure)
+    return (map_update(x0, prob.P, m_off, **base), n_off[0],
+            map_update(x0, prob.P, m_on, stop_on_contraction=True, **base), n_on[0])
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("shift", [1.0, 0.6, 0.3, 0.05])
+def test_stop_on_contraction_ends_early_within_the_tolerance(seed, shift):
+    """The nonlinear two-link arm: where the rule ends the update, it is at a step of at least the tolerance
+    that is below CONTRACTION times the one before and whose extrapolated successor is below the tolerance; the
+    estimate is then within the tolerance (prior stds) of the update without the rule, with fewer iterations
+    and evaluations, the same posterior covariance, NIS and status. Elsewhere the two are the same update."""
+    from kinefuse.estimation.update import CONTRACTION
+    prob = Arm(seed)
+    x_true = np.array([0.3, 1.2, 0.30, 0.25, 0.0, 0.0])
+    x0 = x_true + shift * np.array([1.0, -0.8, 0.02, -0.02, 0.01, 0.01])
+    prob.x0 = x0
+    tol = 0.03  # (at 0.1 these small problems converge before the rule can end any of them)
+    off, n_off, on, n_on = _pair(prob, x0, max_iterations=20, step_tolerance=tol)
+    np.testing.assert_array_equal(on.P, off.P)
+    assert on.nis == off.nis and on.status is off.status
+    steps = [e["step"] for e in on.log]
+    if on.log[-1]["measured"] is False and steps[-1] >= tol:  # ended by the rule
+        assert steps[-1] < CONTRACTION * steps[-2] and steps[-1] ** 2 / steps[-2] < tol
+        assert on.iterations < off.iterations and n_on < n_off and on.status is Status.CONVERGED
+        d = on.X - off.X
+        assert np.sqrt(d @ np.linalg.solve(prob.P, d)) < tol
+        assert abs(on.cost - cost(prob, on.X)) <= LINEARISATION_TOLERANCE
+    else:
+        np.testing.assert_array_equal(on.X, off.X)
+        assert on.iterations == off.iterations and n_on == n_off
+
+
+def test_stop_on_contraction_is_used_on_some_of_these_updates():
+    """(that the test above exercises the rule at all: measured on 5 of its 24 updates)"""
+    ended = 0
+    for seed in range(6):
+        for shift in (1.0, 0.6, 0.3, 0.05):
+            prob = Arm(seed)
+            x0 = np.array([0.3, 1.2, 0.30, 0.25, 0.0, 0.0]) + shift * np.array([1.0, -0.8, 0.02, -0.02, 0.01, 0.01])
+            prob.x0 = x0
+            _, n_off, _, n_on = _pair(prob, x0, max_iterations=20, step_tolerance=0.03)
+            ended += n_on < n_off
+    assert ended >= 4
+
+
+def test_stop_on_contraction_needs_linearise_last_step():
+    prob = Linear(0, -6.0)
+    with pytest.raises(ValueError, match="linearise_last_step"):
+        map_update(prob.x0, prob.P, prob.measure, covariance_at_prediction=True, stop_on_contraction=True)
+
+
+def test_filter_with_stop_on_contraction(monkeypatch):
+    """The filter's default (the rule on) on simulated fullbody data, calibration on, against the same filter
+    without it: as accurate (the coordinates' RMS error/std against the truth over the second half within 2 %:
+    measured 1.663 and 1.664), estimates close (median difference below 0.05 std: measured 0.015 for the
+    parameters, 0.04 for the coordinates; the largest, 0.5 std, in a joint offset), and at least half an
+    evaluation per frame fewer (measured 0.72: 2.61 iterations per frame instead of 3.33). Each frame's answer is
+    an iterate, not the exact MAP, either way: against the filter with step_tolerance 1e-4 (9.1 iterations per
+    frame) the median / 95th percentile / largest difference is 0.009 / 0.15 / 0.72 std without the rule and
+    0.020 / 0.23 / 1.18 with it."""
+    model = load_model("fullbody")
+    sim = simulate(model, SimOptions(duration=1.0, rate=100.0, seed=2))
+    rec = sim.recording
+    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
+    calls = [0]
+    measure = _Frame.measure
+
+    def counting(self, X):
+        calls[0] += 1
+        return measure(self, X)
+
+    monkeypatch.setattr(_Frame, "measure", counting)
+    on = run_filter(model.body, model.sensors, rec.time, readings)
+    n_on, calls[0] = calls[0], 0
+    update = kf_filter.map_update
+    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "stop_on_contraction": False}))
+    off = run_filter(model.body, model.sensors, rec.time, readings)
+    n_off = calls[0]
+    n = model.body.ncoords
+    assert np.median(np.abs(on.mean - off.mean) / off.std) < 0.05
+    cols = [sim.truth_columns.index(c) for c in model.body.coord_names]
+    late = slice(len(rec.time) // 2, None)
+    z = [np.sqrt(np.mean(((res.mean[:, :n] - sim.truth[:, cols]) / res.std[:, :n])[late] ** 2)) for res in (on, off)]
+    assert z[0] == pytest.approx(z[1], rel=0.02)
+    assert n_off - n_on >= 0.5 * len(rec.time)

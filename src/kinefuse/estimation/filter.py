@@ -347,7 +347,8 @@ def run_filter(
             at_prediction = options.information_at == "prediction" and not reinit
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
-                                 covariance_at_prediction=at_prediction, linearise_last_step=at_prediction)
+                                 covariance_at_prediction=at_prediction, linearise_last_step=at_prediction,
+                                 stop_on_contraction=at_prediction)
                 ok = _healthy(res)
                 if ok and reinit_now and screened:
                     res, frame, left_out = _rescreen(layout, X, P, D, res, frame, started, screened, iters,

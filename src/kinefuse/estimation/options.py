@@ -33,7 +33,9 @@ class EstimationOptions:
     readings linearised at the current trajectory and a Rauch-Tung-Striebel backward pass); it stops earlier
     when no state moves by more than ``step_tolerance`` posterior standard deviations"""
     step_tolerance: float = 0.1
-    """stop iterating when the step, measured in prior standard deviations (``sqrt(δᵀ P̃⁻¹ δ)``), is below this"""
+    """stop iterating when the step, measured in prior standard deviations (``sqrt(δᵀ P̃⁻¹ δ)``), is below this
+    (with the posterior at the prediction, the filter's default, also when the next step is predicted to be:
+    ``update.map_update``'s ``stop_on_contraction``)"""
     initial_rate_std: float = 1.0
     """prior std of every coordinate's rate at the first frame (rad/s, m/s)"""
     initial_acc_std: float = 10.0

@@ -32,12 +32,17 @@ extrapolated from the last evaluated step (``e' = e (s'/s)²``, ``e = |r(x + δ)
 length ``s``; cost error ``2 |r − H δ'| e' + e'²``), is below this (chi-square units) and below half the
 decrease ``E − E_lin`` that the linearisation promises (so that the evaluation would have accepted the step)"""
 
+CONTRACTION = 0.5
+"""``stop_on_contraction``: a step may also be the last when it is below this fraction of the step before it and
+the step after it, extrapolated by their ratio (``s² / s_last``), is below ``step_tolerance``"""
+
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
 
 
 class Status(enum.Enum):
-    CONVERGED = "the step, undamped, fell below step_tolerance prior standard deviations"
+    CONVERGED = ("the step, undamped, fell below step_tolerance prior standard deviations (or was predicted to "
+                 "by the contraction of the last two)")
     MAX_ITERATIONS = "max_iterations reached before the step fell below step_tolerance"
     NO_READINGS = "no readings in this frame: the prediction is the estimate"
     STALLED = "no step reduced the cost (damping exhausted); the best point is kept"
@@ -66,15 +71,20 @@ def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
-    linearise_last_step: bool = False,
+    linearise_last_step: bool = False, stop_on_contraction: bool = False,
 ) -> UpdateResult:
     """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item. ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``).
 
     ``linearise_last_step`` (only with ``covariance_at_prediction``, whose posterior needs no Jacobian at the
-    optimum): a proposed step already below ``step_tolerance`` is taken without evaluating ``measure`` at its
-    end, when no step of this update has been rejected and an earlier step was evaluated and accepted whose
+    optimum): a proposed step that would be the last is taken without evaluating ``measure`` at its end, and the
+    update stops there. A step is the last when it is below ``step_tolerance``, or, with
+    ``stop_on_contraction``, when the step after it, extrapolated from the contraction of this step against the
+    last accepted one (``s² / s_last``, for ``s < CONTRACTION · s_last``), would be: the iterations converge
+    linearly, by that ratio, so the estimate is then within about ``s² / s_last`` prior stds of where the
+    evaluated iterations would stop (which is within about the last step of the optimum). It is so taken when no
+    step of this update has been rejected and an earlier step was evaluated and accepted whose
     linearisation error, extrapolated to the new step (quadratically in the step length), puts the error of the
     linearised cost below :data:`LINEARISATION_TOLERANCE` and below half the decrease it promises. A step small in prior stds is not enough on its own:
     after a gap in the readings the prior can be so wide that a 0.07-std step triples the cost that its
@@ -87,6 +97,8 @@ def map_update(
     if linearise_last_step and not covariance_at_prediction:
         raise ValueError("linearise_last_step needs covariance_at_prediction (the posterior at the optimum needs "
                          "the Jacobian there)")
+    if stop_on_contraction and not linearise_last_step:
+        raise ValueError("stop_on_contraction needs linearise_last_step (the last step is taken unevaluated)")
     r, H = measure(X_pred) if initial is None else initial[:2]
     if r.size == 0:
         return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
@@ -98,7 +110,7 @@ def map_update(
     M = HP @ H.T  # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
     S0 = M + np.eye(r.size)
     c0 = cho_factor(S0, lower=True)
-    nis = float(r @ cho_solve(c0, r))
+    nis = float(r @ cho_solve(c0, r, check_finite=False))  # (c0's factorisation checked the input)
     innovation, S_diag = r.copy(), np.diag(S0).copy()
     cost = float(r @ r)
     lam = lambda0
@@ -108,6 +120,7 @@ def map_update(
     fresh = True  # HP and the factor belong to the current H
     rejected = False  # a step of this update has been rejected: every later step is evaluated
     curvature = None  # |r(x + δ) − (r − H δ)| / s² of the last evaluated accepted step (s its length)
+    last_step = None  # the length of the last accepted step
     while it < max_iterations:
         it += 1
         g = -y + H.T @ r
@@ -117,19 +130,24 @@ def map_update(
             M = HP @ H.T
         S = M / a + np.eye(r.size)
         try:
-            cS = cho_factor(S, lower=True)
+            cS = cho_factor(S, lower=True, check_finite=False)  # (finite: from S0's checked input)
         except np.linalg.LinAlgError:
             status = Status.STALLED
             break
         HPg = HP @ g
-        t = cho_solve(cS, HPg) / a
+        t = cho_solve(cS, HPg, check_finite=False) / a
         dy = (g - H.T @ t) / a
         dx = P_pred @ dy
         x_new, y_new = x + dx, y + dy
         step = float(np.sqrt(max(dy @ dx, 0.0)))
         measured = True
         r_lin = r - H @ dx if linearise_last_step else None  # the residuals linearised at x
-        if linearise_last_step and step * (1.0 + lam) < step_tolerance and not rejected and curvature is not None:
+        # the last step: below the tolerance, or (CONTRACTION) the one after it predicted to be, from the ratio of
+        # this step to the last: s (s / s_last) < tolerance, for a clear contraction s < s_last / 2
+        last = step * (1.0 + lam) < step_tolerance or (
+            stop_on_contraction and last_step is not None and step < CONTRACTION * last_step
+            and step * step / last_step * (1.0 + lam) < step_tolerance)
+        if linearise_last_step and last and not rejected and curvature is not None:
             e = curvature * step * step  # the linearisation's error extrapolated from the last evaluated step
             cost_lin = float(y_new @ (x_new - X_pred) + r_lin @ r_lin)
             err = 2 * float(np.sqrt(r_lin @ r_lin)) * e + e * e  # bound on |E(x + δ) − E_lin|
@@ -153,10 +171,12 @@ def map_update(
                 curvature = curv_new
             x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
             fresh = False
+            last_step = step
             # converged when the undamped step would be small too: the damping (1 + λ on the prior term)
             # shrinks a step by at most 1 + λ in the prior's metric, so a step small only because it was
-            # damped after rejections (under a wide prior, by a factor of up to 1e8) does not count
-            if step * (1.0 + lam) < step_tolerance:
+            # damped after rejections (under a wide prior, by a factor of up to 1e8) does not count; a step
+            # taken unevaluated was the last (its H is not the Jacobian at its end)
+            if step * (1.0 + lam) < step_tolerance or not measured:
                 status = Status.CONVERGED
                 break
             lam = max(lam / 10, 1e-9)
@@ -174,7 +194,7 @@ def map_update(
     else:
         HP = H @ P_pred
         L = np.linalg.cholesky(HP @ H.T + np.eye(r.size))
-    B = solve_triangular(L, HP, lower=True)
+    B = solve_triangular(L, HP, lower=True, check_finite=False)
     P = P_pred - B.T @ B
     P = (P + P.T) / 2
     return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r)
