@@ -461,9 +461,12 @@ def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mea
         mean[n3:] = layout.parameters(beta)
         E = Tm @ D[layout.beta] + layout.T_alpha
         std[n3:] = np.sqrt(np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1))
-    for name, idx in balls.items():
-        Di = D[idx]
-        ball_cov[name][k] = P[np.ix_(idx, idx)] + Di @ Di.T
+    if balls:  # every ball's 3 x 3 block in one gather
+        idx = np.array(list(balls.values()))  # (B, 3)
+        Di = D[idx]  # (B, 3, g)
+        blocks = P[idx[:, :, None], idx[:, None, :]] + Di @ np.swapaxes(Di, 1, 2)
+        for name, block in zip(balls, blocks):
+            ball_cov[name][k] = block
 
 
 def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], D: np.ndarray | None = None

@@ -71,7 +71,12 @@ def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_v
     n = layout.n
     s0, s1, s2 = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
     Xp = predict_rows(layout, X, dt)
-    Pp = predict_rows(layout, predict_rows(layout, P, dt).T, dt).T
+    # A P Aᵀ in place on one copy: A on the rows (the first block first: it reads the others' old values), then
+    # on the columns (the same floats as predict_rows twice)
+    Pp = P.copy()
+    for M in (Pp, Pp.T):
+        M[s0] += dt * M[s1] + (dt * dt / 2) * M[s2]
+        M[s1] += dt * M[s2]
     _, Qj = jerk_blocks(dt, jerk_var)
     idx = (s0, s1, s2)
     for a in range(3):

@@ -73,4 +73,5 @@ def reparameterise(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndar
         P = T @ P @ T.T
         D = T @ D
         flipped.append(name)
-    return X, (P + P.T) / 2, D, flipped
+    # (the update's P is exactly symmetric already; the turned one is made so)
+    return X, ((P + P.T) / 2 if flipped else P), D, flipped

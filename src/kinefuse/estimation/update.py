@@ -101,8 +101,8 @@ def map_update(
     if stop_on_contraction and not linearise_last_step:
         raise ValueError("stop_on_contraction needs linearise_last_step (the last step is taken unevaluated)")
     r, H = measure(X_pred) if initial is None else initial[:2]
-    if r.size == 0:
-        return UpdateResult(X_pred, P_pred, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
+    if r.size == 0:  # (P symmetrised as after an update: the filter relies on an exactly symmetric P)
+        return UpdateResult(X_pred, (P_pred + P_pred.T) / 2, Status.NO_READINGS, 0, 0.0, 0.0, r, r, [], H, r)
     x = X_pred.copy()
     y = np.zeros_like(X_pred)
     H0 = H
