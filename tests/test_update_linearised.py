@@ -256,3 +256,66 @@ def test_filter_with_stop_on_contraction(monkeypatch):
     z = [np.sqrt(np.mean(((res.mean[:, :n] - sim.truth[:, cols]) / res.std[:, :n])[late] ** 2)) for res in (on, off)]
     assert z[0] == pytest.approx(z[1], rel=0.02)
     assert n_off - n_on >= 0.5 * len(rec.time)
+
+
+# -------------------------------------------------------------------------------------------------------------
+# chord: the steps after the first keep the first Jacobian's H P̃ and H P̃ Hᵀ (the gradient is the current one), so
+# the fixed point, g = -P̃⁻¹ (x − x̃) + Hᵀ r = 0, is the same MAP; after a rejection the current Jacobian is used.
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_chord_reaches_the_same_optimum(seed):
+    """The nonlinear arm from a radian off, iterated to a tight tolerance: the same X as the exact Gauss-Newton
+    steps (to 1e-7 of a prior std), the same posterior (at the prediction) and both converged."""
+    prob = Arm(seed)
+    kw = dict(max_iterations=200, step_tolerance=1e-10, covariance_at_prediction=True, keep_log=True)
+    exact = map_update(prob.x0, prob.P, prob.measure, **kw)
+    chord = map_update(prob.x0, prob.P, prob.measure, chord=True, **kw)
+    assert exact.status is Status.CONVERGED and chord.status is Status.CONVERGED
+    d = chord.X - exact.X
+    assert np.sqrt(d @ np.linalg.solve(prob.P, d)) < 1e-7
+    np.testing.assert_array_equal(chord.P, exact.P)
+
+
+def test_chord_on_a_linear_model_is_the_exact_update():
+    """(H does not change: every step is the exact one, the same floats)"""
+    for seed in range(4):
+        prob = Linear(seed, -6.0)
+        kw = dict(max_iterations=50, step_tolerance=0.1, covariance_at_prediction=True, lambda0=0.5)
+        exact = map_update(prob.x0, prob.P, prob.measure, **kw)
+        chord = map_update(prob.x0, prob.P, prob.measure, chord=True, **kw)
+        np.testing.assert_array_equal(chord.X, exact.X)
+        assert chord.iterations == exact.iterations
+
+
+def test_chord_after_a_rejection_uses_the_current_jacobian():
+    """From a start where LM rejects its first step, before any step has moved the Jacobian: from the rejection
+    on the chord update takes the exact steps, so the whole update is the exact one (the same log, the same X)."""
+    prob = Arm(3)
+    kw = dict(max_iterations=300, step_tolerance=0.1, covariance_at_prediction=True, lambda0=1e-6, keep_log=True)
+    exact = map_update(prob.x0, prob.P, prob.measure, **kw)
+    chord = map_update(prob.x0, prob.P, prob.measure, chord=True, **kw)
+    assert not exact.log[0]["accepted"] and sum(e["accepted"] for e in exact.log) >= 2  # the case tested
+    assert chord.log == exact.log
+    np.testing.assert_array_equal(chord.X, exact.X)
+
+
+def test_filter_with_chord_steps(monkeypatch):
+    """The filter's default (chord steps on) on simulated arm7 data against the same filter with the exact steps:
+    as accurate (RMS error/std of the coordinates over the second half within 2 %) and close (median
+    difference below 0.02 std: measured 0.005 on 5 s of seed 1), with as many iterations per frame within 5 %."""
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=3.0, rate=100.0, seed=4))
+    rec = sim.recording
+    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
+    on = run_filter(model.body, model.sensors, rec.time, readings)
+    update = kf_filter.map_update
+    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "chord": False}))
+    off = run_filter(model.body, model.sensors, rec.time, readings)
+    assert np.median(np.abs(on.mean - off.mean) / off.std) < 0.02
+    n = model.body.ncoords
+    cols = [sim.truth_columns.index(c) for c in model.body.coord_names]
+    late = slice(len(rec.time) // 2, None)
+    z = [np.sqrt(np.mean(((res.mean[:, :n] - sim.truth[:, cols]) / res.std[:, :n])[late] ** 2)) for res in (on, off)]
+    assert z[0] == pytest.approx(z[1], rel=0.02)
+    assert on.iterations.mean() <= 1.05 * off.iterations.mean()

@@ -72,11 +72,17 @@ def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
-    linearise_last_step: bool = False, stop_on_contraction: bool = False,
+    linearise_last_step: bool = False, stop_on_contraction: bool = False, chord: bool = False,
 ) -> UpdateResult:
     """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item. ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``).
+
+    ``chord``: the steps after the first keep the first Jacobian's ``H P̃`` and ``H P̃ Hᵀ`` (those at the
+    prediction) and take only the gradient ``−P̃⁻¹ (x − x̃) + Hᵀ r`` at the current point: a chord (frozen-matrix)
+    Gauss-Newton step, ``(P̃⁻¹ + H₀ᵀ H₀)⁻¹ g``, whose fixed point ``g = 0`` is the same MAP. It saves the
+    products with ``P̃`` (``m N²``) of every later step, at a convergence rate that depends also on how much H
+    moves over the frame. After a rejected step every later step uses the current Jacobian, as without it.
 
     ``linearise_last_step`` (only with ``covariance_at_prediction``, whose posterior needs no Jacobian at the
     optimum): a proposed step that would be the last is taken without evaluating ``measure`` at its end, and the
@@ -118,7 +124,7 @@ def map_update(
     status = Status.MAX_ITERATIONS
     log: list[dict] = []
     it = 0
-    fresh = True  # HP and the factor belong to the current H
+    Hs = H  # the Jacobian whose H P̃ and H P̃ Hᵀ the steps use (the current one, or with chord the first)
     rejected = False  # a step of this update has been rejected: every later step is evaluated
     curvature = None  # |r(x + δ) − (r − H δ)| / s² of the last evaluated accepted step (s its length)
     last_step = None  # the length of the last accepted step
@@ -126,9 +132,10 @@ def map_update(
         it += 1
         g = -y + H.T @ r
         a = 1.0 + lam
-        if not fresh:
+        if Hs is not H and not (chord and not rejected):
             HP = H @ P_pred
             M = HP @ H.T
+            Hs = H
         S = M / a + np.eye(r.size)
         try:
             cS = cho_factor(S, lower=True, check_finite=False)  # (finite: from S0's checked input)
@@ -137,7 +144,7 @@ def map_update(
             break
         HPg = HP @ g
         t = cho_solve(cS, HPg, check_finite=False) / a
-        dy = (g - H.T @ t) / a
+        dy = (g - Hs.T @ t) / a
         dx = P_pred @ dy
         x_new, y_new = x + dx, y + dy
         step = float(np.sqrt(max(dy @ dx, 0.0)))
@@ -171,7 +178,6 @@ def map_update(
             if measured and r_lin is not None and step > 0:
                 curvature = curv_new
             x, y, r, H, cost = x_new, y_new, r_new, H_new, cost_new
-            fresh = False
             last_step = step
             # converged when the undamped step would be small too: the damping (1 + λ on the prior term)
             # shrinks a step by at most 1 + λ in the prior's metric, so a step small only because it was
@@ -183,7 +189,6 @@ def map_update(
             lam = max(lam / 10, 1e-9)
         else:
             lam *= 10
-            fresh = True
             rejected = True
             if lam > 1e8:
                 status = Status.STALLED
