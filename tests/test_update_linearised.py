@@ -259,8 +259,9 @@ def test_filter_with_stop_on_contraction(monkeypatch):
 
 
 # -------------------------------------------------------------------------------------------------------------
-# chord: the steps after the first keep the first Jacobian's H P̃ and H P̃ Hᵀ (the gradient is the current one), so
-# the fixed point, g = -P̃⁻¹ (x − x̃) + Hᵀ r = 0, is the same MAP; after a rejection the current Jacobian is used.
+# chord: a step after a near-linear one keeps the earlier Jacobian's H P̃ and H P̃ Hᵀ (the gradient is the current
+# one), so the fixed point, g = -P̃⁻¹ (x − x̃) + Hᵀ r = 0, is the same MAP; after a rejection, or a step far from
+# linear, the current Jacobian is used.
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -319,3 +320,23 @@ def test_filter_with_chord_steps(monkeypatch):
     z = [np.sqrt(np.mean(((res.mean[:, :n] - sim.truth[:, cols]) / res.std[:, :n])[late] ** 2)) for res in (on, off)]
     assert z[0] == pytest.approx(z[1], rel=0.02)
     assert on.iterations.mean() <= 1.05 * off.iterations.mean()
+
+
+def test_chord_is_not_kept_over_a_far_from_linear_step():
+    """The arm from a radian off: its first step's linearisation error is far above CHORD_NONLINEARITY of its
+    length, so the second step is the exact one (the same log entry as without the chord)."""
+    from kinefuse.estimation.update import CHORD_NONLINEARITY
+    prob = Arm(0)
+    kw = dict(max_iterations=50, step_tolerance=1e-6, covariance_at_prediction=True, keep_log=True,
+              linearise_last_step=True)
+    exact = map_update(prob.x0, prob.P, prob.measure, **kw)
+    chord = map_update(prob.x0, prob.P, prob.measure, chord=True, **kw)
+    r0, H0 = prob.measure(prob.x0)
+    assert exact.log[0] == chord.log[0] and exact.log[0]["accepted"]
+    # the first step's relative linearisation error, from the problem itself
+    first = map_update(prob.x0, prob.P, prob.measure, max_iterations=1, covariance_at_prediction=True)
+    dx = first.X - prob.x0
+    d = prob.measure(first.X)[0] - (r0 - H0 @ dx)
+    s = np.sqrt(dx @ np.linalg.solve(prob.P, dx))
+    assert np.linalg.norm(d) / s > 10 * CHORD_NONLINEARITY
+    assert exact.log[1] == chord.log[1]

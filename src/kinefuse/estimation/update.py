@@ -37,6 +37,12 @@ CONTRACTION = 0.5
 """``stop_on_contraction``: a step may also be the last when it is below this fraction of the step before it and
 the step after it, extrapolated by their ratio (``s² / s_last``), is below ``step_tolerance``"""
 
+CHORD_NONLINEARITY = 0.05
+"""``chord``: the step matrix is kept only while the last evaluated step's linearisation error, relative to its
+length, ``|r(x + δ) − (r − H δ)| / s``, is below this: H then moved by about twice that over the step (relative to
+the step), and a chord step is nearly the exact one. Measured in the first-step errors over 5-8 s trials:
+fullbody 0.02-0.04, arm7 below 0.03, the IMU chain of the tests 0.15-0.7 (there the chord would cost steps)"""
+
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
 
@@ -78,11 +84,12 @@ def map_update(
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``).
 
-    ``chord``: the steps after the first keep the first Jacobian's ``H P̃`` and ``H P̃ Hᵀ`` (those at the
-    prediction) and take only the gradient ``−P̃⁻¹ (x − x̃) + Hᵀ r`` at the current point: a chord (frozen-matrix)
-    Gauss-Newton step, ``(P̃⁻¹ + H₀ᵀ H₀)⁻¹ g``, whose fixed point ``g = 0`` is the same MAP. It saves the
-    products with ``P̃`` (``m N²``) of every later step, at a convergence rate that depends also on how much H
-    moves over the frame. After a rejected step every later step uses the current Jacobian, as without it.
+    ``chord``: a step after the first may keep the ``H P̃`` and ``H P̃ Hᵀ`` of an earlier Jacobian (at first
+    the prediction's) and take only the gradient ``−P̃⁻¹ (x − x̃) + Hᵀ r`` at the current point: a chord
+    (frozen-matrix) Gauss-Newton step, ``(P̃⁻¹ + Hₛᵀ Hₛ)⁻¹ g``, whose fixed point ``g = 0`` is the same MAP. It
+    saves the products with ``P̃`` (``m N²``) of that step. The matrix is kept only while the last evaluated step
+    was near-linear (:data:`CHORD_NONLINEARITY`), where the chord step is nearly the exact one; after a rejected
+    step every later step uses the current Jacobian, as without it.
 
     ``linearise_last_step`` (only with ``covariance_at_prediction``, whose posterior needs no Jacobian at the
     optimum): a proposed step that would be the last is taken without evaluating ``measure`` at its end, and the
@@ -132,7 +139,9 @@ def map_update(
         it += 1
         g = -y + H.T @ r
         a = 1.0 + lam
-        if Hs is not H and not (chord and not rejected):
+        # chord: keep the step matrix while the last evaluated step was near-linear (H moved little over it)
+        keep = chord and not rejected and curvature is not None and curvature * last_step < CHORD_NONLINEARITY
+        if Hs is not H and not keep:
             HP = H @ P_pred
             M = HP @ H.T
             Hs = H
@@ -149,7 +158,7 @@ def map_update(
         x_new, y_new = x + dx, y + dy
         step = float(np.sqrt(max(dy @ dx, 0.0)))
         measured = True
-        r_lin = r - H @ dx if linearise_last_step else None  # the residuals linearised at x
+        r_lin = r - H @ dx if linearise_last_step or chord else None  # the residuals linearised at x
         # the last step: below the tolerance, or (CONTRACTION) the one after it predicted to be, from the ratio of
         # this step to the last: s (s / s_last) < tolerance, for a clear contraction s < s_last / 2
         last = step * (1.0 + lam) < step_tolerance or (
