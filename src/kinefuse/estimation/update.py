@@ -40,8 +40,9 @@ the step after it, extrapolated by their ratio (``s² / s_last``), is below ``st
 CHORD_NONLINEARITY = 0.05
 """``chord``: the step matrix is kept only while the last evaluated step's linearisation error, relative to its
 length, ``|r(x + δ) − (r − H δ)| / s``, is below this: H then moved by about twice that over the step (relative to
-the step), and a chord step is nearly the exact one. Measured in the first-step errors over 5-8 s trials:
-fullbody 0.02-0.04, arm7 below 0.03, the IMU chain of the tests 0.15-0.7 (there the chord would cost steps)"""
+the step), and a chord step is nearly the exact one. The first steps' errors over 5-8 s trials, roughly (10-90 %
+of frames, against a typical first step): fullbody 0.02-0.04, arm7 0.01-0.03, the IMU chain of
+test_magnetometer_bias 0.15-0.7 (where the chord would cost steps)"""
 
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
@@ -131,7 +132,7 @@ def map_update(
     status = Status.MAX_ITERATIONS
     log: list[dict] = []
     it = 0
-    Hs = H  # the Jacobian whose H P̃ and H P̃ Hᵀ the steps use (the current one, or with chord the first)
+    Hs = H  # the Jacobian whose H P̃ and H P̃ Hᵀ the steps use (the current one, or with chord an earlier one)
     rejected = False  # a step of this update has been rejected: every later step is evaluated
     curvature = None  # |r(x + δ) − (r − H δ)| / s² of the last evaluated accepted step (s its length)
     last_step = None  # the length of the last accepted step
