@@ -3,8 +3,11 @@
     python -m bench [--repeats 5] [--out docs/benchmarks.md] [--quick]
 
 Each method runs in its own process (one BLAS thread, its own peak memory; OpenSim's and ezc3d's bindings never
-share a process) ``--repeats`` times; the table gives the estimator loop's frames per second (median, min, max;
-no file I/O, no model loading), the ratio of kinefuse's median to each peer's, the process's peak resident
+share a process). The ``--repeats`` are interleaved: round ``k`` runs every method once, each in a fresh process
+that first makes one untimed warm-up run (this machine's speed drifts by tens of percent over minutes, and a ratio
+of medians taken minutes apart would carry that drift); the table gives the estimator loop's frames per second (median, min, max;
+no file I/O, no model loading), kinefuse's ratio to each peer's (the median over the
+rounds of the two frames/s in the same round), the process's peak resident
 memory, and the accuracy beside the speed. Peers that are not installed (``pip install biorbd``; ``opensim``
 from the ``peers`` extra) or data that is absent (``../shared/data``) are listed as skipped, with the reason.
 ``--quick`` (what CI runs) is one repeat, a 2 s simulation and no OpenSim tool run: a smoke test of the runner,
@@ -182,8 +185,16 @@ def _one_frame_trc(path: Path) -> Path:
     return path
 
 
-def run_one(method: str, repeats: int, quick: bool) -> dict:
-    """One method in this process: its measurements as a dict (``fps``: one per repeat)."""
+def run_one(method: str, repeats: int, quick: bool, warmup: bool = False) -> dict:
+    """One method in this process: its measurements as a dict (``fps``: one per repeat; with ``warmup`` one run
+    more is made first and left out)."""
+    out = _run_one(method, repeats + warmup, quick)
+    if warmup and "fps" in out:
+        out["fps"] = out["fps"][1:]
+    return out
+
+
+def _run_one(method: str, repeats: int, quick: bool) -> dict:
     tool, case, _ = METHODS[method]
     if case == "gait2354" and not G.is_dir():
         return {"skipped": f"no shared data at {DATA}"}
@@ -206,10 +217,10 @@ def run_one(method: str, repeats: int, quick: bool) -> dict:
     return out
 
 
-def _child(method: str, repeats: int, quick: bool) -> dict:
+def _child(method: str, repeats: int, quick: bool, warmup: bool = False) -> dict:
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = [sys.executable, str(HERE / "__main__.py"), "--one", method, "--repeats", str(repeats)] + (
-        ["--quick"] if quick else [])
+        ["--quick"] if quick else []) + (["--warmup"] if warmup else [])
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
@@ -217,13 +228,26 @@ def _child(method: str, repeats: int, quick: bool) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _merge(method: str, runs: list[dict]) -> dict:
+    """One method's rounds as one result: every round's frames/s (or start-up seconds), the largest peak memory,
+    the accuracy of the last round (the same in every round)."""
+    skipped = next((r for r in runs if "skipped" in r), None)
+    if skipped:
+        return skipped
+    if method == "kinefuse-startup":
+        return {"frames": 1, "startup": [r["seconds"] for r in runs], "peak_mib": max(r["peak_mib"] for r in runs)}
+    return {**runs[-1], "fps": [f for r in runs for f in r["fps"]], "peak_mib": max(r["peak_mib"] for r in runs)}
+
+
 def _fmt(v, spec: str, none: str = "") -> str:
     return none if v is None else format(v, spec)
 
 
 def table(results: dict[str, dict]) -> list[str]:
-    """The markdown table of the results (ratios: kinefuse's median over each row's median)."""
-    base = {c: statistics.median(results[m]["fps"]) for m, c in (("kinefuse-off", "off"), ("kinefuse-all", "all"))
+    """The markdown table of the results (ratios: the median over the rounds of kinefuse's frames/s over the
+    peer's in the same round, run seconds apart: a ratio of the two medians would carry the machine's drift
+    between the rounds)."""
+    base = {c: results[m]["fps"] for m, c in (("kinefuse-off", "off"), ("kinefuse-all", "all"))
             if "fps" in results.get(m, {})}
     rows = ["| method | case | what | frames | frames/s median (min-max) | kinefuse off / all ÷ it "
             "| peak MiB | marker RMS mm | flexion vs OpenSim deg |", "|---|---|---|---|---|---|---|---|---|"]
@@ -240,7 +264,8 @@ def table(results: dict[str, dict]) -> list[str]:
         med = statistics.median(r["fps"])
         ratio = ""
         if case == "gait2354" and base and not m.startswith("kinefuse"):
-            ratio = " / ".join(f"{base[k] / med:.2f}" for k in ("off", "all") if k in base)
+            ratio = " / ".join(f"{statistics.median(np.divide(base[k], r['fps'])):.2f}" for k in ("off", "all")
+                               if k in base and len(base[k]) == len(r["fps"]))
         rms = r.get("marker_rms")
         rows.append(f"| {m} | {case} | {what} | {r['frames']} | {med:.1f} ({min(r['fps']):.1f}-{max(r['fps']):.1f}) "
                     f"| {ratio} | {r['peak_mib']:.0f} | {_fmt(None if rms is None else 1000 * rms, '.2f')} "
@@ -254,21 +279,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=None, help="write the table as markdown here (docs/benchmarks.md)")
     ap.add_argument("--quick", action="store_true", help="one repeat, short simulations: a smoke test")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--warmup", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.one:
-        print(json.dumps(run_one(a.one, a.repeats, a.quick)))
+        print(json.dumps(run_one(a.one, a.repeats, a.quick, a.warmup)))
         return
     repeats = 1 if a.quick else a.repeats
     t0 = time.perf_counter()
-    results = {}
-    for m in METHODS:
-        if m == "kinefuse-startup":  # a fresh process each time: the start-up is what a process pays once
-            runs = [_child(m, 1, a.quick) for _ in range(repeats)]
-            results[m] = next((r for r in runs if "skipped" in r), None) or {
-                "frames": 1, "startup": [r["seconds"] for r in runs], "peak_mib": max(r["peak_mib"] for r in runs)}
-        else:
-            results[m] = _child(m, repeats, a.quick)
-        r = results[m]
+    runs: dict[str, list[dict]] = {m: [] for m in METHODS}
+    for _ in range(repeats):  # round-robin: every method once per round, each in a fresh process
+        for m in METHODS:
+            if runs[m] and "skipped" in runs[m][0]:
+                continue
+            # (the start-up is what a fresh process pays once: no warm-up there)
+            runs[m].append(_child(m, 1, a.quick, warmup=not a.quick and m != "kinefuse-startup"))
+    results = {m: _merge(m, rs) for m, rs in runs.items()}
+    for m, r in results.items():
         if "startup" in r:
             print(f"{m:18s} {statistics.median(r['startup']):8.2f} s", flush=True)
             continue
@@ -292,10 +318,11 @@ def _page(rows: list[str], repeats: int, quick: bool, seconds: float) -> str:
         f"Written by `{cmd}` on {datetime.date.today().isoformat()} (kinefuse {kinefuse.__version__}, python "
         f"{platform.python_version()}, {platform.machine()}, {os.cpu_count()} CPUs, one BLAS thread per process, "
         f"{repeats} repeat(s) per method, {seconds:.0f} s in all). Every method ran in its own process in this one "
-        "run; frames/s is the estimator loop (no file I/O, no model loading) except for `opensim-tool`, the whole "
+        "run, the repeats interleaved (round k ran every method once, each in a fresh process after one untimed "
+        "warm-up run); frames/s is the estimator loop (no file I/O, no model loading) except for `opensim-tool`, the whole "
         "tool as a user runs it, and `kinefuse-startup`, seconds from a fresh process's `import kinefuse` to the first "
-        "frame's estimate (the .osim model read and built; median of fresh processes). `kinefuse off / all ÷ it` is kinefuse's median frames/s (calibration off, on) "
-        "over the peer's. Marker RMS: per frame, the RMS over the markers of the model-to-measured distance, "
+        "frame's estimate (the .osim model read and built; median of fresh processes). `kinefuse off / all ÷ it` is the median over the rounds of kinefuse's frames/s "
+        "(calibration off, on) over the peer's in the same round. Marker RMS: per frame, the RMS over the markers of the model-to-measured distance, "
         "averaged over the frames OpenSim's reference run solved (0.4-1.6 s; OpenSim's `marker_error_RMS`, its rows "
         "show that stored run). "
         "Flexion: the largest RMS difference of hip, knee and ankle flexion from OpenSim 4.6's IK.",
