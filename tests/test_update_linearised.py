@@ -31,6 +31,26 @@ def counted(measure):
     return wrapped, calls
 
 
+def filter_runs(monkeypatch, model, rec, *overrides):
+    """``run_filter`` on ``rec`` once per dict of ``map_update`` keywords that override the filter's own:
+    ``[(output, number of measure calls)]``."""
+    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
+    calls = [0]
+    measure, update = _Frame.measure, kf_filter.map_update
+
+    def counting(self, X):
+        calls[0] += 1
+        return measure(self, X)
+
+    monkeypatch.setattr(_Frame, "measure", counting)
+    out = []
+    for kw_over in overrides:
+        monkeypatch.setattr(kf_filter, "map_update", lambda *a, _o=kw_over, **kw: update(*a, **{**kw, **_o}))
+        calls[0] = 0
+        out.append((run_filter(model.body, model.sensors, rec.time, readings), calls[0]))
+    return out
+
+
 def both(prob, x0, **kw):
     full_m, full_n = counted(prob.measure)
     lin_m, lin_n = counted(prob.measure)
@@ -134,25 +154,10 @@ def test_filter_same_estimates_fewer_evaluations(monkeypatch):
     estimates and stds as with every step evaluated, residual statistics to second order, and fewer ``measure``
     calls."""
     model = load_model("arm7")
-    sim = simulate(model, SimOptions(duration=1.5, rate=100.0, seed=3))
-    rec = sim.recording
-    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
-    calls = [0]
-    measure = _Frame.measure
-
-    def counting(self, X):
-        calls[0] += 1
-        return measure(self, X)
-
-    monkeypatch.setattr(_Frame, "measure", counting)
-    update = kf_filter.map_update
-    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "stop_on_contraction": False}))
-    lin = run_filter(model.body, model.sensors, rec.time, readings)
-    n_lin, calls[0] = calls[0], 0
-    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "linearise_last_step": False,
-                                                                               "stop_on_contraction": False}))
-    full = run_filter(model.body, model.sensors, rec.time, readings)
-    n_full = calls[0]
+    rec = simulate(model, SimOptions(duration=1.5, rate=100.0, seed=3)).recording
+    (lin, n_lin), (full, n_full) = filter_runs(
+        monkeypatch, model, rec, {"stop_on_contraction": False},
+        {"linearise_last_step": False, "stop_on_contraction": False})
     np.testing.assert_allclose(lin.mean, full.mean, rtol=0, atol=1e-9 * np.max(full.std))
     np.testing.assert_allclose(lin.std, full.std, rtol=1e-9)
     assert np.array_equal(lin.iterations, full.iterations) and lin.status == full.status
@@ -234,21 +239,7 @@ def test_filter_with_stop_on_contraction(monkeypatch):
     model = load_model("fullbody")
     sim = simulate(model, SimOptions(duration=1.0, rate=100.0, seed=2))
     rec = sim.recording
-    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
-    calls = [0]
-    measure = _Frame.measure
-
-    def counting(self, X):
-        calls[0] += 1
-        return measure(self, X)
-
-    monkeypatch.setattr(_Frame, "measure", counting)
-    on = run_filter(model.body, model.sensors, rec.time, readings)
-    n_on, calls[0] = calls[0], 0
-    update = kf_filter.map_update
-    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "stop_on_contraction": False}))
-    off = run_filter(model.body, model.sensors, rec.time, readings)
-    n_off = calls[0]
+    (on, n_on), (off, n_off) = filter_runs(monkeypatch, model, rec, {}, {"stop_on_contraction": False})
     n = model.body.ncoords
     assert np.median(np.abs(on.mean - off.mean) / off.std) < 0.05
     cols = [sim.truth_columns.index(c) for c in model.body.coord_names]
@@ -308,11 +299,7 @@ def test_filter_with_chord_steps(monkeypatch):
     model = load_model("arm7")
     sim = simulate(model, SimOptions(duration=3.0, rate=100.0, seed=4))
     rec = sim.recording
-    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
-    on = run_filter(model.body, model.sensors, rec.time, readings)
-    update = kf_filter.map_update
-    monkeypatch.setattr(kf_filter, "map_update", lambda *a, **kw: update(*a, **{**kw, "chord": False}))
-    off = run_filter(model.body, model.sensors, rec.time, readings)
+    (on, _), (off, _) = filter_runs(monkeypatch, model, rec, {}, {"chord": False})
     assert np.median(np.abs(on.mean - off.mean) / off.std) < 0.02
     n = model.body.ncoords
     cols = [sim.truth_columns.index(c) for c in model.body.coord_names]

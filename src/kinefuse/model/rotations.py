@@ -180,37 +180,49 @@ highest power first, led by zeros to one length (``0 · s + 0`` keeps them exact
 _HORNER_TABLE.setflags(write=False)
 
 
+def _horner_or_closed(s: np.ndarray, table: np.ndarray, closed) -> np.ndarray:
+    """``(len(table), s.size)`` for a flat ``s``: the series of ``table``'s rows (Horner coefficients, highest
+    power first) where ``s`` is in the series range, ``closed(t)`` (rows of closed forms of ``t = √s``) beyond."""
+    small = s < _SERIES_ANGLE**2
+    every = bool(np.all(small))
+    out = np.empty((len(table), s.size))
+    ss = s if every else s[small]
+    if ss.size:
+        acc = np.zeros((len(table), ss.size))
+        for col in table.T:
+            acc = acc * ss + col[:, None]
+        if every:
+            return acc
+        out[:, small] = acc
+    if not every:
+        out[:, ~small] = closed(np.sqrt(s[~small]))
+    return out
+
+
+def _closed_jet(t: np.ndarray) -> list[np.ndarray]:
+    """The nine coefficients of :func:`_abc_jet` in closed form, beyond the series range."""
+    sn, cs = np.sin(t), np.cos(t)
+    a1 = cs / t - sn / t**2
+    b1 = sn / t**2 - 2 * (1 - cs) / t**3
+    c1 = (1 - cs) / t**3 - 3 * (t - sn) / t**4
+    a2 = -sn / t - 2 * cs / t**2 + 2 * sn / t**3
+    b2 = cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4
+    c2 = sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5
+    return [sn / t, (1 - cs) / t**2, (t - sn) / t**3,
+            a1 / (2 * t), b1 / (2 * t), c1 / (2 * t),
+            (a2 - a1 / t) / (4 * t**2), (b2 - b1 / t) / (4 * t**2), (c2 - c1 / t) / (4 * t**2)]
+
+
+def _closed(t: np.ndarray) -> list[np.ndarray]:
+    """A, B, C in closed form, beyond the series range."""
+    sn, cs = np.sin(t), np.cos(t)
+    return [sn / t, (1 - cs) / t**2, (t - sn) / t**3]
+
+
 def _abc_jet(s: np.ndarray) -> np.ndarray:
     """``(3, 3, *s.shape)``: ``[d, c]`` the ``d``-th s-derivative (0..2) of A, B, C (c = 0, 1, 2), the same
     values as :func:`_abc` (the same series and closed forms), all nine in one Horner pass."""
-    shape = s.shape
-    s = s.reshape(-1)
-    out = np.empty((9, s.size))
-    small = s < _SERIES_ANGLE**2
-    every = bool(np.all(small))
-    ss = s if every else s[small]
-    if ss.size:
-        acc = np.zeros((9, ss.size))
-        for col in _HORNER_TABLE.T:
-            acc = acc * ss + col[:, None]
-        if every:
-            out = acc
-        else:
-            out[:, small] = acc
-    if not every:
-        big = ~small
-        t = np.sqrt(s[big])
-        sn, cs = np.sin(t), np.cos(t)
-        a1 = cs / t - sn / t**2
-        b1 = sn / t**2 - 2 * (1 - cs) / t**3
-        c1 = (1 - cs) / t**3 - 3 * (t - sn) / t**4
-        a2 = -sn / t - 2 * cs / t**2 + 2 * sn / t**3
-        b2 = cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4
-        c2 = sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5
-        out[:, big] = [sn / t, (1 - cs) / t**2, (t - sn) / t**3,
-                       a1 / (2 * t), b1 / (2 * t), c1 / (2 * t),
-                       (a2 - a1 / t) / (4 * t**2), (b2 - b1 / t) / (4 * t**2), (c2 - c1 / t) / (4 * t**2)]
-    return out.reshape((3, 3) + shape)
+    return _horner_or_closed(s.reshape(-1), _HORNER_TABLE, _closed_jet).reshape((3, 3) + s.shape)
 
 
 def exp(r: np.ndarray) -> np.ndarray:
@@ -291,25 +303,7 @@ def exp_left_jacobian_jet(
 def _abc0(s: np.ndarray) -> np.ndarray:
     """``(3, *s.shape)``: A, B, C of ``s``, the values of :func:`_abc` (the same series, in one Horner pass
     for the three, and closed forms)."""
-    shape = s.shape
-    s = s.reshape(-1)
-    small = s < _SERIES_ANGLE**2
-    every = bool(np.all(small))
-    out = np.empty((3, s.size))
-    ss = s if every else s[small]
-    if ss.size:
-        acc = np.zeros((3, ss.size))
-        for col in _HORNER_TABLE[:3].T:
-            acc = acc * ss + col[:, None]
-        if every:
-            out = acc
-        else:
-            out[:, small] = acc
-    if not every:
-        t = np.sqrt(s[~small])
-        sn, cs = np.sin(t), np.cos(t)
-        out[:, ~small] = [sn / t, (1 - cs) / t**2, (t - sn) / t**3]
-    return out.reshape((3,) + shape)
+    return _horner_or_closed(s.reshape(-1), _HORNER_TABLE[:3], _closed).reshape((3,) + s.shape)
 
 
 def exp_left_jacobian(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
