@@ -253,9 +253,10 @@ def test_divergence_is_detected_reported_and_recovered_from():
     """From t = 2 s every reading is 1 m away (the capture volume was re-zeroed): every reading is rejected,
     then the filter reports a divergence, re-initialises from the data and tracks again: from 1 s after the
     re-initialisation each coordinate's RMS error is below 5 deg and none is lost (all within 10 deg). A bound
-    on the largest error alone is no test of tracking here: the hand's rotation carries a bias after the
-    re-initialisation (error/std about 3), and over seeds 1-8 its largest late error is 2.4-9.0 deg (RMS
-    0.9-5.9) with either LM stopping rule (measured 2026-12-14); this seed's is 6.1 deg (RMS 4.3)."""
+    on the largest error alone is no test of tracking here: the hand's rotation is off by up to 3-6 of its stds
+    in the first seconds of arm7 trials even on clean data (the calibration still converging: seeds 1, 5, 6 at
+    2 s: 3.3, 3.0, -5.1), and over seeds 1-8 its largest late error here is 2.4-9.0 deg (RMS 0.9-5.9) with
+    either LM stopping rule (measured 2026-12-14); this seed's is 6.1 deg (RMS 4.3)."""
     model = load_model("arm7")
     sim = simulate(model, SimOptions(duration=8.0, rate=50.0, seed=5))
     rec = _corrupt(sim, model.sensors, slice(100, None), shift=np.array([1.0, 0.0, 0.0]))
