@@ -354,3 +354,36 @@ def test_outlier_probability_zero_is_no_gate_and_a_tiny_one_still_gates(tmp_path
     assert results["0"] == {}
     assert results["1e-300"].get("hand_pose", 0) >= 10
 
+
+
+def test_a_frame_before_the_calibration_starts_is_evaluated_once_for_the_gate_and_the_consider_step():
+    """Before the calibration starts, the gate evaluates the frame once with the parameters' columns and hands
+    ``(r, H, ∂r/∂α)`` of the kept readings to ``considered``: the same frame and ``measure(X)`` as when
+    ``considered`` evaluates them itself, and the gate's own ``(r, H)`` are those of the frame without the
+    parameters (their columns zero)."""
+    from kinefuse.estimation import filter as kf
+    from kinefuse.estimation.process import predict
+
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=0.2, rate=100.0, seed=2))
+    rec = sim.recording
+    layout = kf.build_layout(model.body, model.sensors, EstimationOptions())
+    assert layout.nparams and layout.G.shape[1]
+    X, P = kf.initial_state(layout, EstimationOptions(), None)
+    X, P = predict(layout, X, P, 0.01, kf.jerk_variances(layout, 1000.0), None)
+    D = np.random.default_rng(0).normal(size=(layout.size, layout.G.shape[1])) * 0.01
+    present = [(i, rec.values[3, [rec.columns.index(c) for c in s.columns]]) for i, s in enumerate(model.sensors)]
+    present[1] = (1, present[1][1] + 0.5)  # an outlier: the gate drops it
+    frame = kf._Frame(layout, present, False)
+    gates = {d: 20.0 for d in {s.tangent_dim for s in model.sensors}}
+    kept, (r, H, HP), dropped, with_params = kf._gate(frame, X, P, gates, D)
+    assert dropped == [1] and with_params is not None
+    r0, H0 = kept.measure(X)
+    np.testing.assert_array_equal(r, r0)
+    np.testing.assert_array_equal(H, H0)
+    P_beta = P[layout.beta, layout.beta]
+    a_frame, a_x = kf.considered(kept, X, P_beta, D, with_params)
+    b_frame, b_x = kf.considered(kept, X, P_beta, D)
+    np.testing.assert_array_equal(a_frame.whiten, b_frame.whiten)
+    for u, v in zip(a_x, b_x):
+        np.testing.assert_array_equal(u, v)

@@ -327,16 +327,16 @@ def run_filter(
                 frame = _Frame(layout, present, True)
             reinit_now = reinit  # solving from the prior: more iterations, information at the optimum
             iters = max(options.max_iterations, 50) if reinit else options.max_iterations
-            initial = None
+            initial = with_params = None
             if frame.m and not reinit and k > 0:
                 m_all = frame.m
-                frame, initial, dropped = _gate(frame, X, P, gates, D)
+                frame, initial, dropped, with_params = _gate(frame, X, P, gates, D)
                 for i in dropped:
                     rejected[sensors[i].name] += 1
                 # most of a frame's readings rejected: evidence that the state, not the readings, is wrong
                 all_rejected = all_rejected + 1 if frame.m <= m_all / 2 else 0
             if not started:
-                frame, at_x = considered(frame, X, P[layout.beta, layout.beta], D)
+                frame, at_x = considered(frame, X, P[layout.beta, layout.beta], D, with_params)
                 if at_x is not None:  # (the gate's residuals are not decorrelated; these are)
                     initial = at_x
             X_lin = X  # where the posterior information is evaluated (the prediction, by default)
@@ -470,13 +470,28 @@ def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mea
 
 
 def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], D: np.ndarray | None = None
-          ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray, np.ndarray], list[int]]:
+          ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray, np.ndarray], list[int], tuple[np.ndarray, ...] | None]:
     """Drop the readings whose normalised innovation ``r̃ᵀ S⁻¹ r̃`` exceeds the gate for their dimension, ``S``
     their block of the predictive covariance ``H P̃ Hᵀ + A Aᵀ + I`` at the prediction, with the parameters'
     uncertainty in it even before they are estimated (``H`` then taken with their columns) and that of the
     combinations held at their prior (``A = H D + ∂r/∂α``, ``D`` their effect on the state). Returns the frame
-    kept, ``measure`` at the prediction for it, and the sensors dropped."""
-    r, H = frame.measure(X)
+    kept, ``measure`` at the prediction for it, the sensors dropped, and, for a frame whose parameters are held
+    (before the calibration starts), ``(r, H, ∂r/∂α)`` of the kept readings with the parameters' columns, which
+    :func:`considered` takes instead of evaluating them again (else None).
+
+    Such a frame is evaluated once, with the parameters' columns: its own Jacobian is that one with them zeroed
+    (the same floats; a frame without parameters has zero columns there)."""
+    L = frame.layout
+    if frame.use_params or not L.nparams:
+        full = frame
+        r, H = frame.measure(X)
+        Hg = H
+    else:
+        full = _Frame(L, frame.present, True)
+        r, Hg = full.measure(X)
+        H = Hg.copy()
+        H[:, L.beta] = 0.0
+    with_params = None if full is frame else (r, Hg, full.alpha_jacobian(X))
     HP = H @ P
     by_dim: dict[int, list[tuple[int, int]]] = {}  # reading dimension -> (sensor, first row), gated ones only
     for i, rows in frame.rows:
@@ -485,9 +500,7 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
             by_dim.setdefault(d, []).append((i, rows.start))
     dropped: list[int] = []
     if not by_dim:  # no gate (outlier_probability = 0)
-        return frame, (r, H, HP), dropped
-    full = frame if frame.use_params or not frame.layout.nparams else _Frame(frame.layout, frame.present, True)
-    Hg = H if full is frame else full.measure(X)[1]
+        return frame, (r, H, HP), dropped, with_params
     HgP = HP if full is frame else Hg @ P
     A = None
     if frame.layout.G.shape[1]:
@@ -501,14 +514,16 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
         nis = np.sum(rk * np.linalg.solve(S, rk[..., None])[..., 0], axis=1)
         dropped += [items[j][0] for j in np.flatnonzero(nis > gates[d])]
     if not dropped:
-        return frame, (r, H, HP), []
+        return frame, (r, H, HP), [], with_params
     kept = frame.without(set(dropped))
     keep = np.concatenate([np.arange(rows.start, rows.stop) for i, rows in frame.rows if i not in dropped] + [[]])
     keep = keep.astype(int)
-    return kept, (r[keep], H[keep], HP[keep]), dropped
+    return kept, (r[keep], H[keep], HP[keep]), dropped, None if with_params is None else tuple(
+        a[keep] for a in with_params)
 
 
-def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray | None = None
+def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray | None = None,
+               with_params: tuple[np.ndarray, ...] | None = None
                ) -> tuple[_Frame, tuple[np.ndarray, np.ndarray] | None]:
     """The frame, while the parameters are held at their prior, with their uncertainty considered: its
     readings' whitened noise covariance becomes ``C = I + H_β P_ββ H_βᵀ + A Aᵀ`` (``H_β`` the readings'
@@ -518,16 +533,21 @@ def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray |
     the placements' errors, which are the same in every frame, are taken as independent between frames: the
     state does not carry its correlation with them while they are held. Also returns the new frame's
     ``measure(X)``, from the same evaluation (``None``, and the frame as it is, for a frame without readings or
-    a model without parameters)."""
+    a model without parameters). ``with_params``: ``(r, H, ∂r/∂α)`` of the frame's readings at ``X`` with the
+    parameters' columns, if the caller has them (:func:`_gate`)."""
     L = frame.layout
     if not frame.m or not L.nparams:
         return frame, None
-    full = _Frame(L, frame.present, True)
-    r, H = full.measure(X)
+    if with_params is None:
+        full = _Frame(L, frame.present, True)
+        r, H = full.measure(X)
+        Ha = full.alpha_jacobian(X)
+    else:
+        r, H, Ha = with_params
     Hb = H[:, L.beta]
     C = Hb @ P_beta @ Hb.T + np.eye(frame.m)
     if L.G.shape[1]:
-        A = full.alpha_jacobian(X) + (H @ D if D is not None and D.shape[1] else 0.0)
+        A = Ha + (H @ D if D is not None and D.shape[1] else 0.0)
         C += A @ A.T
     W = np.linalg.cholesky(C)
     Hx = H.copy()
