@@ -179,7 +179,7 @@ def _statics(body: Body) -> _Statics:
             for lev in range(1, max(depth, default=0) + 1))
         free = [k for k, s in enumerate(body.segments) if s.joint.type == "free"]
         fc = [body.coord_start[k] + i for k in free for i in range(3)]
-        st = _Statics(parents, np.array(parents, dtype=np.intp),
+        st = _Statics(parents, body.parent_index,
                       tuple(bool(np.array_equal(F, np.eye(3))) for F in body.frame_R), free,
                       np.array(fc, dtype=np.intp), np.array([k for k in free for _ in range(3)], dtype=np.intp),
                       any(s.joint.has_translation for s in body.segments),
