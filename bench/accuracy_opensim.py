@@ -2,7 +2,7 @@
 
     python bench/accuracy_opensim.py CASE [--method filter|smoother] [--calibration all|sensors|off]
                                           [--no-ik-setup | --ik-setup FILE] [--no-static] [--out DIR]
-                                          [option=value ...]
+                                          [--scale-setup [--whole-static]] [option=value ...]
 
 CASE is one of:
 
@@ -14,7 +14,9 @@ CASE is one of:
 
 The IK setup of the trial is passed (``--ik-setup``) unless ``--no-ik-setup``; ``--ik-setup FILE`` passes another
 (e.g. a copy with some tasks off; the marker RMS is still over the markers of the case's own setup, those
-OpenSim's reference run used). The static trial is passed for the generic model unless ``--no-static``.
+OpenSim's reference run used). The static trial is passed for the generic model unless ``--no-static``. ``--scale-setup`` passes
+``subject01_Setup_Scale.xml`` (``--scale-setup``) instead, whose static trial is the marker placer's frames
+(``--whole-static``: the whole static file as well).
 ``option=value`` pairs set ``[estimation]`` options (numbers or strings).
 
 Prints, per OpenSim coordinate, the RMS difference from OpenSim's IK over the frames OpenSim solved (deg, or
@@ -60,6 +62,7 @@ CASES = {
                              marker_set="gait2354_walk/gait2354_Scale_MarkerSet.xml",
                              ref="gait2354_walk/subject01_walk1_ik_osim46.mot",
                              scaled="gait2354_walk/subject01_simbody.osim",
+                             scale_setup="gait2354_walk/subject01_Setup_Scale.xml",
                              errors="gait2354_walk/subject01_walk1_ik_marker_errors.sto"),
     "rajagopal": dict(model="rajagopal_walk/subject_walk_scaled.osim", trial="rajagopal_walk/markers_walk.trc",
                       setup="rajagopal_walk/ik_tasks_walk.xml", static="rajagopal_walk/static_walk_1.trc",
@@ -77,6 +80,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-ik-setup", action="store_true")
     ap.add_argument("--ik-setup", default=None, help="an IK setup or task file instead of the case's own")
     ap.add_argument("--no-static", action="store_true")
+    ap.add_argument("--scale-setup", action="store_true",
+                    help="pass the case's OpenSim scale setup: its static trial (the placer's time range) instead of "
+                         "the whole static file, its marker placer's tasks")
+    ap.add_argument("--whole-static", action="store_true", help="with --scale-setup: pass the whole static file too")
     ap.add_argument("--out", default=None, help="also write the result files here")
     ap.add_argument("--config", default=None, help="a kinefuse --config file (option=value pairs are added to it)")
     ap.add_argument("--offset-std", type=float, default=0.02, help="prior std of the segment offsets (m)")
@@ -97,7 +104,10 @@ def main(argv: list[str] | None = None) -> None:
         key, _, val = kv.partition("=")
         overrides[key] = option_value(val)
     setup = None if a.no_ik_setup else Path(a.ik_setup) if a.ik_setup else path("setup")
-    static = None if a.no_static else path("static")
+    static = None if a.no_static or (a.scale_setup and not a.whole_static) else path("static")
+    if a.scale_setup and not c.get("scale_setup"):
+        sys.exit(f"{a.case} has no scale setup")
+    scale_setup = DATA / c["scale_setup"] if a.scale_setup else None
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "config.toml"  # the overrides as a user's --config file would give them
         table = read_toml(a.config, "config file") if a.config else {}
@@ -105,14 +115,15 @@ def main(argv: list[str] | None = None) -> None:
         config.write_text(tomli_w.dumps(table))
         options = load_options(model, config, a.calibration)
         res = estimate(model, path("trial"), method=a.method, config=config, calibration=a.calibration,
-                       ik_setup=setup, static=static)
+                       ik_setup=setup, static=static, scale_setup=scale_setup)
     if a.out:
         res.write(a.out)
     s = res.summary
     print(f"{a.case}: {len(res.time)} frames, {s['frames_per_second']:.1f} frames/s, method {a.method}, "
           f"prior stds: offsets {a.offset_std} m, markers {a.marker_std} m, "
           f"calibration {options.calibration}, ik setup {'no' if setup is None else 'yes'}, "
-          f"static {'no' if static is None else 'yes'}")
+          f"static {'no' if static is None and scale_setup is None else 'yes'}"
+          f"{', scale setup' if scale_setup is not None else ''}")
     for n in res.notes:
         print(f"  note: {n[:150]}")
     ref = read_sto(path("ref"))

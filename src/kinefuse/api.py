@@ -13,7 +13,8 @@ from typing import Callable, Literal, Sequence
 
 import numpy as np
 
-from .estimation.filter import FilterOutput, run_filter
+from .estimation.filter import FilterOutput, build_layout, run_filter
+from .estimation.layout import carry_parameters
 from .estimation.options import EstimationOptions, parse_options
 from .estimation.smoother import run_smoother
 from .io.bind import bind, read_recordings
@@ -314,7 +315,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
              options: EstimationOptions | None = None, config: str | Path | None = None,
              calibration: str | None = None, progress: Callable[[int, int], None] | None = None,
              lab_axes: Sequence[str] | None = None, ik_setup: str | Path | None = None,
-             static: str | Path | Recording | None = None, marker_set: str | Path | None = None) -> Result:
+             static: str | Path | Recording | None = None, marker_set: str | Path | None = None,
+             scale_setup: str | Path | None = None) -> Result:
     """Estimate the movement (and calibration) in ``recordings`` with ``model``.
 
     ``model``: a :class:`Model`, a TOML path, a built-in name or an OpenSim ``.osim`` file; ``recordings``:
@@ -330,9 +332,27 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     ``outlier_probability`` (an ``options`` object given here is used as it is).
     ``static``: a static trial (the subject standing still) estimated first, by the smoother; the movement
     trial starts from its posterior calibration (means and their full covariance). ``marker_set``: an OpenSim
-    marker set file added to an ``.osim`` model (see :func:`load_model`).
+    marker set file added to an ``.osim`` model (see :func:`load_model`). ``scale_setup``: an OpenSim scale
+    setup (:func:`~kinefuse.io.ik_setup.read_scale_setup`) whose marker placer's tasks fit the static trial, as
+    OpenSim places the markers (marker weights as noise, coordinate tasks as priors; the movement trial keeps
+    ``ik_setup``'s); its ``marker_file``, within the placer's ``time_range``, is the static trial unless
+    ``static`` is given (then all of it), and its ``marker_set_file`` the marker set unless ``marker_set`` is.
+    Its measurements are not used: the segment sizes are estimated, not scaled by marker distances.
     Raises :class:`SpecError` for bad input.
     """
+    scale, static_range = None, None
+    if scale_setup is not None:
+        from .io.ik_setup import read_scale_setup
+
+        scale = read_scale_setup(scale_setup)
+        if marker_set is None and scale.marker_set_file is not None and not isinstance(model, Model) \
+                and str(model).lower().endswith(".osim"):
+            marker_set = scale.marker_set_file
+        if static is None:
+            if scale.static_file is None:
+                raise SpecError(f"{scale.source}: the marker placer names no marker_file (the static trial): give "
+                                "--static")
+            static, static_range = scale.static_file, scale.placer.time_range
     sensors, locked = _model_tables(config) if config is not None else ([], None)
     if not isinstance(model, Model):
         model = load_model(model, marker_set, sensors=sensors, locked=locked, where=str(config))
@@ -384,26 +404,56 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     readings = bind(model, rec, notes)
     readings = [np.full_like(z, np.nan) if s.name in unused else z for s, z in zip(model.sensors, readings)]
     run = run_smoother if method == "smoother" else run_filter
-    params_prior = None
+    params_prior = layout = None
     if static is not None:
         srec = static if isinstance(static, Recording) else read_recordings([static], lab_axes)
-        if ik_setup is not None and tasks:
-            srec = merge([srec, task_readings(srec.time, tasks)])
+        s_model, s_tasks, s_unused = model, tasks if ik_setup is not None else {}, set()
+        if scale is not None:
+            from .io.ik_setup import static_model, task_readings
+
+            if not scale.placer_applied:
+                notes.append(f"{scale.source}: its marker placer is off (apply false); its tasks fit the static "
+                             "trial all the same")
+            s_model, s_tasks, s_unused, s_notes = static_model(model, scale.placer)
+            notes += s_notes
+            srec = _in_time_range(srec, static_range, scale.source)
+        if s_tasks:
+            srec = merge([srec, task_readings(srec.time, s_tasks, "--ik-setup coordinate tasks" if scale is None
+                                              else "--scale-setup marker-placer tasks")])
+        s_read = [np.full_like(z, np.nan) if s.name in s_unused else z
+                  for s, z in zip(s_model.sensors, bind(s_model, srec, notes))]
         # the static trial is offline whatever the method: the smoother (the filter grows overconfident on
         # the weakly determined placements of a trial that repeats one pose)
-        s_out = run_smoother(model.body, model.sensors, srec.time, bind(model, srec, notes), options)
+        s_out = run_smoother(s_model.body, s_model.sensors, srec.time, s_read, options)
         if s_out.started_frame < 0:
             raise SpecError(f"{srec.source}: --static: no frame of the static trial determines every coordinate; "
                             "its calibration cannot be used")
         X, P = s_out.final
-        layout = s_out.layout
-        params_prior = (X[layout.beta].copy(), P[layout.beta, layout.beta].copy())
-        rms = _marker_rms(s_out, model)
+        src = s_out.layout
+        # the movement trial's own layout: the static's coordinate tasks may determine combinations that it
+        # cannot (OpenSim's lumbar_extension = 0 in the static pose), which it then holds at the static's value
+        layout, beta0, P_bb0 = carry_parameters(src, X[src.beta], P[src.beta, src.beta],
+                                                build_layout(model.body, model.sensors, options))
+        params_prior = (beta0, P_bb0)
+        rms = _marker_rms(s_out, s_model)
         notes.append(f"calibration from the static trial {srec.source} ({len(srec.time)} frames"
                      + (f", marker RMS {rms:.4g} m)" if rms is not None else ")"))
-    out = run(model.body, model.sensors, rec.time, readings, options, progress, params_prior=params_prior)
+    out = run(model.body, model.sensors, rec.time, readings, options, progress, layout=layout,
+              params_prior=params_prior)
     trial = Path(str(paths[0])).name.split(".")[0] if paths else "trial"
     return Result(model, out, method, tuple(notes), trial)
+
+
+def _in_time_range(rec: Recording, time_range: tuple[float, float] | None, source: str) -> Recording:
+    """The frames of ``rec`` within a setup file's ``time_range`` (all of them without one)."""
+    if time_range is None:
+        return rec
+    a, b = time_range
+    keep = (rec.time >= a - 1e-9) & (rec.time <= b + 1e-9)
+    if not keep.any():
+        raise SpecError(f"{source}: time_range {a:g} {b:g} holds no frame of {rec.source} "
+                        f"({rec.time[0]:g} to {rec.time[-1]:g} s)")
+    return replace(rec, time=rec.time[keep], values=rec.values[keep])
 
 
 def _estimation_table(config: str | Path) -> dict:

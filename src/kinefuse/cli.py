@@ -153,6 +153,10 @@ def estimate(
     marker_set: Optional[Path] = typer.Option(None, help="an OpenSim marker set XML (a scale setup's "
                                                          "marker_set_file) whose markers are added to the .osim "
                                                          "model, replacing those of the same name"),
+    scale_setup: Optional[Path] = typer.Option(None, help="an OpenSim scale setup XML: its marker placer's tasks "
+                                                          "fit the static trial (its marker_file, unless --static), "
+                                                          "its marker_set_file is the marker set (unless "
+                                                          "--marker-set)"),
 ) -> None:
     """Estimate movement and calibration: writes states.csv, results.nc and summary.json."""
     from .api import estimate as run
@@ -163,7 +167,7 @@ def estimate(
             raise SpecError(f"--method: must be filter or smoother, got {method!r}")
         with _progress() as bar:
             res = run(model, *recordings, method=method, config=config, calibration=calibration, progress=bar,
-                      ik_setup=ik_setup, static=static, marker_set=marker_set)
+                      ik_setup=ik_setup, static=static, marker_set=marker_set, scale_setup=scale_setup)
         written = res.write(out)
     except SpecError as e:
         _fail(str(e))

@@ -13,7 +13,7 @@ Names follow FORMATS.md ``states.csv``: ``<segment>.<coord>``, ``.vel``, ``.acc`
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -64,6 +64,10 @@ class StateLayout:
     # (None: all n). Below n when some coordinates are never fixed by one frame's readings: with inertial
     # sensors only, the root's position.
     coordinate_rank: int | None = None
+    # (g, g) lower factor ``C`` of the held combinations' covariance when it is not the prior's (``α ~ N(0, I)``,
+    # None): after a static trial that determined them (:func:`carry_parameters`), ``α ~ N(0, C Cᵀ)`` about the
+    # prior mean that carries the static's estimate
+    alpha_factor: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -88,8 +92,9 @@ class StateLayout:
 
     @cached_property
     def T_alpha(self) -> np.ndarray:
-        """``∂p/∂α = diag(σ_p) G`` (``m_p × g``): how the held combinations would move the parameters."""
-        return self.params.whiten(self.G)
+        """``∂p/∂α = diag(σ_p) G`` (``m_p × g``): how the held combinations would move the parameters, per
+        standard deviation of theirs (``diag(σ_p) G C`` with an :attr:`alpha_factor` ``C``)."""
+        return self.params.whiten(self.G if self.alpha_factor is None else self.G @ self.alpha_factor)
 
     def kinematic_names(self) -> list[str]:
         c = list(self.body.coord_names)
@@ -115,6 +120,33 @@ class StateLayout:
         for i, own, pidx in self.params.sensor_slices:
             out[i][own] = p[pidx]
         return out
+
+
+def carry_parameters(src: StateLayout, beta: np.ndarray, P_bb: np.ndarray, dst: StateLayout
+                     ) -> tuple[StateLayout, np.ndarray, np.ndarray]:
+    """The posterior ``β ~ N(beta, P_bb)`` of ``src``'s parameters (a static trial's) as the prior of ``dst``'s (a
+    movement trial's, of the same parameters, whose readings may leave more combinations undetermined): returns
+    ``dst`` with its held combinations at ``src``'s estimate (its prior mean moved along ``G``) and their
+    covariance ``src``'s (:attr:`StateLayout.alpha_factor`), and ``dst``'s ``(β, P_ββ)``. With the same bases
+    this is ``(dst, beta, P_bb)``. The correlations between the held combinations and the rest are left out."""
+    a, b = src.params, dst.params
+    if a.names != b.names or not np.array_equal(a.std, b.std) or not np.array_equal(a.mean, b.mean) or \
+            (a.factor is None) != (b.factor is None) or (a.factor is not None and not np.array_equal(a.factor, b.factor)):
+        raise ValueError("carry_parameters: the two layouts estimate different parameters or priors")
+    if src.N.shape == dst.N.shape and np.array_equal(src.N, dst.N):
+        return dst, beta, P_bb
+    if src.alpha_factor is not None:
+        raise ValueError("carry_parameters: the source layout's held combinations are not at their prior")
+    A = dst.N.T @ src.N
+    # the whitened parameters w = N β + G α (src's held α ~ N(0, I)) split along dst's bases: dst's β is the part
+    # along dst.N, dst's held α the part along dst.G (their mean and covariance)
+    Ga = dst.G.T @ src.N
+    alpha = Ga @ beta
+    S = Ga @ P_bb @ Ga.T + dst.G.T @ src.G @ src.G.T @ dst.G
+    params = replace(b, mean=b.mean + b.whiten((dst.G @ alpha)[:, None])[:, 0]) if alpha.size else b
+    factor = np.linalg.cholesky(S + 1e-15 * np.eye(len(S))) if alpha.size else None
+    Ag = dst.N.T @ src.G  # src's held directions that dst estimates: their prior
+    return replace(dst, params=params, alpha_factor=factor), A @ beta, A @ P_bb @ A.T + Ag @ Ag.T
 
 
 def build_params(body: Body, sensors: tuple[Sensor, ...], calibration: str, offset_drift: float,

@@ -27,7 +27,8 @@ from ..sensors.registry import Model, build_model
 from .markers import label_to_name
 from .recording import Recording
 
-__all__ = ["CoordinateTask", "IKSetup", "apply_ik_setup", "read_ik_setup", "task_readings"]
+__all__ = ["CoordinateTask", "IKSetup", "ScaleSetup", "apply_ik_setup", "read_ik_setup", "read_scale_setup",
+           "static_model", "task_readings"]
 
 
 @dataclass(frozen=True)
@@ -74,16 +75,9 @@ def _weight(el: ET.Element, path: Path) -> float:
     return w
 
 
-def read_ik_setup(path: str | Path) -> IKSetup:
-    """Read an OpenSim IK setup (or a bare IKTaskSet) file."""
-    path = Path(path)
-    root = _parse(path)
-    tool = root.find(".//InverseKinematicsTool")
-    tasks_el = (tool if tool is not None else root).find(".//IKTaskSet")
-    if tasks_el is None and root.tag == "IKTaskSet":
-        tasks_el = root
-    if tasks_el is None:
-        raise SpecError(f"{path}: no IKTaskSet (not an OpenSim inverse-kinematics setup file)")
+def _task_set(tasks_el: ET.Element, path: Path) -> tuple[dict[str, float], dict[str, CoordinateTask]]:
+    """The marker weights and coordinate tasks of an ``IKTaskSet`` element (inline, or in the file its ``file``
+    attribute names, relative to ``path``'s folder)."""
     task_path = path
     if tasks_el.get("file"):
         task_path = path.parent / tasks_el.get("file")
@@ -110,16 +104,73 @@ def read_ik_setup(path: str | Path) -> IKSetup:
         coords[name] = CoordinateTask(w, vt, value)
     if not markers and not coords:
         raise SpecError(f"{task_path}: the IKTaskSet has no marker or coordinate task")
-    time_range = None
-    text = tool.findtext("time_range") if tool is not None else None
+    return markers, coords
+
+
+def _time_range(el: ET.Element | None) -> tuple[float, float] | None:
+    text = el.findtext("time_range") if el is not None else None
     if text and len(text.split()) == 2:
         try:
             a, b = (float(x) for x in text.split())
-            time_range = (a, b)
+            return a, b
         except ValueError:
             pass
+    return None
+
+
+def read_ik_setup(path: str | Path) -> IKSetup:
+    """Read an OpenSim IK setup (or a bare IKTaskSet) file."""
+    path = Path(path)
+    root = _parse(path)
+    tool = root.find(".//InverseKinematicsTool")
+    tasks_el = (tool if tool is not None else root).find(".//IKTaskSet")
+    if tasks_el is None and root.tag == "IKTaskSet":
+        tasks_el = root
+    if tasks_el is None:
+        raise SpecError(f"{path}: no IKTaskSet (not an OpenSim inverse-kinematics setup file)")
+    markers, coords = _task_set(tasks_el, path)
     get = (lambda tag: (tool.findtext(tag) or "").strip() or None) if tool is not None else (lambda tag: None)
-    return IKSetup(str(path), markers, coords, get("model_file"), get("marker_file"), time_range)
+    return IKSetup(str(path), markers, coords, get("model_file"), get("marker_file"), _time_range(tool))
+
+
+@dataclass(frozen=True)
+class ScaleSetup:
+    """What kinefuse takes from an OpenSim scale setup (``--scale-setup FILE``): the marker placer's task set,
+    which fits the static trial as OpenSim's marker placer fits it, the static trial, and the generic model's
+    marker set. File names are resolved against the setup file's folder, as OpenSim does."""
+
+    source: str
+    placer: IKSetup  # the MarkerPlacer's IKTaskSet (marker weights, coordinate tasks) and its time range
+    static_file: Path | None  # the MarkerPlacer's marker_file (else the ModelScaler's)
+    marker_set_file: Path | None  # the GenericModelMaker's marker_set_file
+    placer_applied: bool  # the MarkerPlacer's apply flag
+
+
+def read_scale_setup(path: str | Path) -> ScaleSetup:
+    """Read an OpenSim ScaleTool setup file (e.g. ``subject01_Setup_Scale.xml``). Its ``MeasurementSet`` (the
+    scale factors OpenSim computes from marker distances) is not read: kinefuse estimates the segment sizes
+    from the trials themselves."""
+    path = Path(path)
+    root = _parse(path)
+    tool = root if root.tag == "ScaleTool" else root.find(".//ScaleTool")
+    if tool is None:
+        raise SpecError(f"{path}: no ScaleTool (not an OpenSim scale setup file)")
+    placer = tool.find("MarkerPlacer")
+    tasks_el = placer.find("IKTaskSet") if placer is not None else None
+    if tasks_el is None:
+        raise SpecError(f"{path}: the ScaleTool has no MarkerPlacer with an IKTaskSet (the tasks the static trial "
+                        "is fitted with)")
+    markers, coords = _task_set(tasks_el, path)
+    scaler = tool.find("ModelScaler")
+
+    def file_of(el: ET.Element | None, tag: str) -> Path | None:
+        text = (el.findtext(tag) or "").strip() if el is not None else ""
+        return None if not text or text == "Unassigned" else path.parent / text
+
+    static = file_of(placer, "marker_file") or file_of(scaler, "marker_file")
+    applied = (placer.findtext("apply") or "true").strip().lower() != "false"
+    setup = IKSetup(str(path), markers, coords, None, None if static is None else str(static), _time_range(placer))
+    return ScaleSetup(str(path), setup, static, file_of(tool.find("GenericModelMaker"), "marker_set_file"), applied)
 
 
 def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01, keep_unused: bool = False
@@ -153,11 +204,7 @@ def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01, keep_unuse
     unknown = sorted(set(setup.marker_weights) - {s["name"] for s in raw.get("sensors", [])})
     if unknown:
         notes.append(f"{setup.source}: marker task(s) for markers the model does not have: {', '.join(unknown)}")
-    owner = {}
-    for seg in raw["segments"]:
-        for i, c in enumerate(seg.get("coords", []) or []):
-            init = seg.get("initial", 0.0)
-            owner[c] = (seg["name"], float(init[i] if isinstance(init, list) else init))
+    owner = _coordinate_owners(raw)
     readings: dict[str, float] = {}
     skipped = []
     for c, task in setup.coordinate_tasks.items():
@@ -182,8 +229,72 @@ def unused_markers(model: Model, setup: IKSetup) -> set[str]:
     return {s.name for s in model.sensors if s.kind == "marker" and setup.marker_weights.get(s.name, 0.0) <= 0}
 
 
-def task_readings(time: np.ndarray, readings: dict[str, float]) -> Recording:
+def static_model(model: Model, placer: IKSetup, scale: float = 0.01) -> tuple[Model, dict[str, float], set[str], list[str]]:
+    """``model`` (the movement trial's, after :func:`apply_ik_setup`) as a static trial fitted by OpenSim's
+    marker placer sees it: markers with noise ``scale / √w`` of the placer's weights, a ``<coord>_task``
+    goniometer per placer coordinate task (those the movement trial has too take the placer's weight, the others
+    are added after the model's sensors, so that every sensor of ``model`` keeps its index). Returns it, the task
+    readings (NaN for tasks of the movement trial only), the sensors without a reading in the static trial
+    (markers the placer gives no weight, those tasks) and notes."""
+    raw = copy.deepcopy(model.raw)
+    if not raw.get("segments"):
+        raise SpecError(f"{placer.source}: --scale-setup needs a model built from a spec (TOML or .osim)")
+    owner = _coordinate_owners(raw)
+    sensors, readings, unused = raw.get("sensors", []), {}, set()
+    have = {s["name"] for s in sensors}
+    for s in sensors:
+        name = s["name"]
+        if s.get("type") == "marker":
+            w = placer.marker_weights.get(name, 0.0)
+            if w > 0:
+                s["noise"] = scale / float(np.sqrt(w))
+            else:
+                unused.add(name)
+        elif s.get("type") == "goniometer" and name.endswith("_task") and s.get("coord") == name[: -len("_task")]:
+            task = placer.coordinate_tasks.get(s["coord"])
+            if task is None:
+                unused.add(name)
+                readings[f"{name}.angle"] = float("nan")
+            else:
+                s["noise"] = scale / float(np.sqrt(task.weight))
+                readings[f"{name}.angle"] = owner[s["coord"]][1] if task.value_type == "default_value" else task.value
+    absent = []
+    for c, task in placer.coordinate_tasks.items():
+        name = f"{c}_task"
+        if name in have:
+            continue
+        if c not in owner:
+            absent.append(c)
+            continue
+        sensors.append({"name": name, "type": "goniometer", "joint": owner[c][0], "coord": c,
+                        "noise": scale / float(np.sqrt(task.weight))})
+        readings[f"{name}.angle"] = owner[c][1] if task.value_type == "default_value" else task.value
+    raw["sensors"] = sensors
+    notes = []
+    left = sorted(n for n in unused if n not in readings and not n.endswith("_task"))
+    if left:
+        notes.append(f"{placer.source}: {len(left)} marker(s) without a marker-placer task of weight > 0 are not "
+                     f"used in the static trial: {', '.join(left)}")
+    if absent:
+        notes.append(f"{placer.source}: marker-placer coordinate task(s) for coordinates the model does not "
+                     f"estimate (locked or absent): {', '.join(absent)}")
+    new = replace(build_model(parse_spec(raw, source=model.source)), marker_set=model.marker_set)
+    return new, readings, unused, notes
+
+
+def _coordinate_owners(raw: dict) -> dict[str, tuple[str, float]]:
+    """Coordinate name -> (its segment, its default value) of a model spec."""
+    owner = {}
+    for seg in raw["segments"]:
+        for i, c in enumerate(seg.get("coords", []) or []):
+            init = seg.get("initial", 0.0)
+            owner[c] = (seg["name"], float(init[i] if isinstance(init, list) else init))
+    return owner
+
+
+def task_readings(time: np.ndarray, readings: dict[str, float], source: str = "--ik-setup coordinate tasks"
+                  ) -> Recording:
     """The coordinate tasks' pseudo-readings at every time of the trial."""
     cols = list(readings)
     values = np.tile(np.array([readings[c] for c in cols], dtype=float), (len(time), 1))
-    return Recording(np.asarray(time, dtype=float), cols, values, "--ik-setup coordinate tasks")
+    return Recording(np.asarray(time, dtype=float), cols, values, source)
