@@ -312,7 +312,10 @@ def run_filter(
         # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))
         # moved; the reported covariance adds D Dᵀ, so the error bars include what the data cannot tell.
         D = np.zeros((layout.size, layout.G.shape[1]))
+        block: list | None = None  # relinearise: [start (X, P, D) after the frame before, frames, estimates, usable]
         for k in range(T):
+            if options.relinearise and k > 0 and block is None:
+                block = [(X.copy(), P.copy(), D.copy()), [], [], True]
             if k > 0:
                 dt = time[k] - time[k - 1]
                 X, P = predict(layout, X, P, dt, jerk_var, beta_rate if started else None)
@@ -343,7 +346,7 @@ def run_filter(
             if options.parameter_jacobian_at_prediction > 0 and frame.use_params and frame.m and not reinit_now:
                 frame.anchor(options.parameter_jacobian_at_prediction,
                              initial[1] if initial is not None else frame.measure(X)[1])
-            P_pred = P
+            X_pred, P_pred = X, P
             at_prediction = options.information_at == "prediction" and not reinit
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
@@ -403,6 +406,21 @@ def run_filter(
                 H = res.H
                 D = D - P @ (H.T @ (H @ D + frame.alpha_jacobian(X_lin)))  # (N x g products: g << m)
             X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
+            if block is not None:
+                block[3] = block[3] and frame.use_params and not (reinit_now or diverged or flipped)
+                if block[3]:
+                    block[1].append(frame)
+                    block[2].append((X_pred, X, P_pred, P))
+                if len(block[1]) == options.relinearise or not block[3]:
+                    if block[3]:
+                        from .smoother import relinearise_block  # (the smoother's step, on this block)
+
+                        passed = tuple(np.array(a) for a in zip(*block[2]))
+                        X, P, D = relinearise_block(layout, time[k - len(block[1]) : k + 1], block[1], passed,
+                                                    block[0], options)
+                        X, P, D, more = reparameterise(layout, X, P, D, rblocks)
+                        flipped = list(flipped) + list(more)
+                    block = None
             if trace is not None:
                 trace.append(FrameTrace(tuple(i for i, _ in frame.present), frame.use_params, diverged,
                                         tuple(flipped), X.copy()))

@@ -60,6 +60,19 @@ class EstimationOptions:
     10 mm noise 1.6 and 0.4) and on simulated fullbody leaves 15 of 159 parameters with error/std > 2 instead of
     27, the placements 4.4 mm from 10.6 instead of 8.1, with 3.97 LM iterations per frame instead of 3.01. The
     weight that cancels depends on the model: no theory gives it yet, so it is not the default"""
+    relinearise: int = 0
+    """experimental, off by default (0): every this many frames the filter goes back over the frames since the
+    last time and relinearises them by one Gauss-Newton step of their MAP problem, the smoother's step on that
+    block: the Rauch-Tung-Striebel means over the filter's own pass give the block's smoothed trajectory, and a
+    forward pass with every frame's readings linearised there (instead of at each frame's own prediction)
+    gives the state the filter goes on from. Still causal: a frame's estimate uses the readings up to it. The
+    calibration's information is then gathered at better estimates, and the filter is less overconfident:
+    on simulated arm7 (seed 6) the parameters' error/std is 1.3-1.7 at 1-2 s instead of 3.4-3.7 with 10; on
+    fullbody 14 of 159 parameters end with error/std > 2 instead of 28 (largest 4.2 instead of 14.9) with 25;
+    the hand lever's wrist centre drifts 15 mm in 20 s instead of 40 (error/std 4.2 instead of 17). It costs
+    1.3-1.5 times the filter's time (one linear Kalman pass over the block, and an N x N factorisation per
+    frame for the RTS means). Blocks with a re-initialisation, a Grassia flip or frames before the calibration
+    starts are left as they are"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
@@ -93,12 +106,14 @@ class EstimationOptions:
             raise SpecError(f"estimation option calibration: must be all, sensors or off, got {self.calibration!r}")
         if self.observability not in OBSERVABILITY:
             raise SpecError(f"estimation option observability: must be frame, bias or window, got {self.observability!r}")
+        if not isinstance(self.relinearise, int) or self.relinearise < 0:
+            raise SpecError(f"estimation option relinearise: must be a whole number of frames >= 0, got {self.relinearise!r}")
         if not 0.0 <= self.parameter_jacobian_at_prediction <= 1.0:
             raise SpecError("estimation option parameter_jacobian_at_prediction: must be between 0 and 1, got "
                             f"{self.parameter_jacobian_at_prediction!r}")
 
 
-_INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes"}
+_INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes", "relinearise"}
 
 
 def parse_options(table: dict[str, Any], source: str = "<options>", base: EstimationOptions | None = None

@@ -174,13 +174,42 @@ class _Forward:
         self.innovation_sq: dict[str, float] = {}
 
 
+def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame], passed: tuple[np.ndarray, ...],
+                      start: tuple[np.ndarray, np.ndarray, np.ndarray], options: EstimationOptions
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The filter's state after the block of frames ``frames`` (at ``time[1:]``; all with the parameters
+    estimated, no re-initialisation and no flip among them), relinearised by one Gauss-Newton step of the
+    block's MAP problem (the step the smoother takes over a whole trial).
+
+    ``passed``: the filter's own pass over the block, ``(X̃, X̂, P̃, P)`` per frame (predicted and posterior
+    means and covariances); ``start``: ``(X, P, D)`` after the frame before the block (at ``time[0]``). The
+    Rauch-Tung-Striebel means over the filter's pass give the block's smoothed trajectory; a forward Kalman pass
+    from ``start`` with every frame's readings linearised there gives the returned ``(X, P, D)``."""
+    Xp, Xf, Pp, Pf = passed
+    xs = Xf.copy()
+    for j in range(len(frames) - 2, -1, -1):  # the means of the RTS pass: x_j + P_j Aᵀ P̃⁻¹ (x_{j+1} − x̃_{j+1})
+        try:
+            v = cho_solve(cho_factor(Pp[j + 1], lower=True, check_finite=False), xs[j + 1] - Xp[j + 1],
+                          check_finite=False)
+        except np.linalg.LinAlgError:
+            v = np.linalg.lstsq(Pp[j + 1], xs[j + 1] - Xp[j + 1], rcond=None)[0]
+        xs[j] = Xf[j] + predict_rows(layout, Pf[j], time[j + 2] - time[j + 1]).T @ v
+    # position 0 is the frame before the block: its posterior is the start, and it has no readings here
+    trace = [FrameTrace((), True, False, (), start[0])] + [FrameTrace((), True, False, (), x) for x in xs]
+    ctx = _Context(layout, time, trace, [_Frame(layout, [], True)] + list(frames), options, start=start)
+    fwd = ctx.forward(np.concatenate([start[0][None], xs]), lambda k=1: None)
+    return fwd.X[-1].copy(), fwd.P[-1].copy(), fwd.D[-1].copy()
+
+
 class _Context:
     def __init__(self, layout: StateLayout, time: np.ndarray, trace: list[FrameTrace], frames: list[_Frame],
-                 options: EstimationOptions, params_prior=None):
+                 options: EstimationOptions, params_prior=None,
+                 start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None):
         self.layout, self.time, self.trace, self.frames, self.options = layout, time, trace, frames, options
         self.jerk_var = jerk_variances(layout, options.jerk_std)
         self.beta_rate = beta_drift_rate(layout)
-        self.X0, self.P0 = initial_state(layout, options, params_prior)
+        self.X0, self.P0 = initial_state(layout, options, params_prior) if start is None else start[:2]
+        self.D0 = None if start is None else start[2]
         self.groups = [residual_groups(s) for s in layout.sensors]
 
     # the transition into frame k: X_k = A X_{k-1} + w (or, at a re-initialisation, the kinematic prior)
@@ -214,7 +243,7 @@ class _Context:
         fw = _Forward(T, L.size, g)
         inn = {key: 0.0 for gr in self.groups for key, _ in gr}
         X, P = self.X0.copy(), self.P0.copy()
-        D = np.zeros((L.size, g))
+        D = np.zeros((L.size, g)) if self.D0 is None else self.D0.copy()
         for k in range(T):
             if k > 0:
                 X, P = self._predict(k, X, P)

@@ -1,0 +1,112 @@
+"""``relinearise = L`` (an experimental filter option): every L frames the filter relinearises the block of frames
+since the last time, by one Gauss-Newton step of the block's MAP problem (the Rauch-Tung-Striebel means over
+its own pass give the block's smoothed trajectory; a forward pass with every frame's readings linearised there
+gives the new state), and goes on from there.
+
+Why: each frame's information about the calibration is taken at that frame's prediction, and early in a trial
+those predictions are far off; the filter then ends overconfident (the smoother, which relinearises every frame
+at one trajectory, is not). Measured (2026-12-14) on clean simulated arm7 (8 s at 50 Hz, seed 6), RMS over the
+parameters of error/std at 1 / 2 / 4 / 8 s: 3.38 / 3.67 / 3.30 / 2.46 without, 1.26 / 1.73 / 1.34 / 0.92 with
+``relinearise = 10``; ``hand.rz`` error/std -5.70 / -4.48 / -3.75 / -4.48 without, -1.27 / -0.73 / -0.58 / -1.62
+with it, at 1.3 times the filter's time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from kinefuse.estimation.filter import run_filter
+from kinefuse.estimation.options import EstimationOptions, parse_options
+from kinefuse.model.spec import SpecError, parse_spec
+from kinefuse.sensors import load_model
+from kinefuse.sensors.registry import build_model
+from kinefuse.sim.simulate import SimOptions, simulate
+
+
+def slider_model():
+    """A body whose readings are linear in the whole state: a base that translates (x, y, z), a slider on it along
+    (1, 1, 0) at an estimated offset, markers of estimated placement on both (no rotation anywhere)."""
+    axes = ([1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0])
+    markers = [("B0", "base", [0.05, 0.0, 0.0]), ("B1", "base", [0.0, 0.06, 0.02]), ("B2", "base", [0.0, 0.0, 0.1]),
+               ("A0", "arm", [0.03, 0.0, 0.0]), ("A1", "arm", [0.0, 0.04, 0.0])]
+    spec = {
+        "model": {"name": "sliders"},
+        "segments": [
+            {"name": "base", "parent": "world", "joint": "custom", "coords": ["x", "y", "z"],
+             "drives": [{"kind": "translation", "axis": a, "coord": c} for a, c in zip(axes, "xyz")],
+             "offset": [0.0, 0.0, 1.0], "offset_std": 0.0, "initial": [0.0, 0.0, 0.0],
+             "initial_std": [0.1, 0.1, 0.1], "range": [[-0.5, 0.5]] * 3},
+            {"name": "arm", "parent": "base", "joint": "custom", "coords": ["s"],
+             "drives": [{"kind": "translation", "axis": [1.0, 1.0, 0.0], "coord": "s"}],
+             "offset": [0.1, 0.0, -0.2], "offset_std": 0.02, "initial": 0.0, "initial_std": 0.1,
+             "range": [[-0.3, 0.3]]},
+        ],
+        "sensors": [{"name": n, "type": "marker", "segment": seg, "position": p, "position_std": 0.01,
+                     "noise": 0.003} for n, seg, p in markers],
+    }
+    return build_model(parse_spec(spec, source="sliders.toml"))
+
+
+def _run(model, sim, **options):
+    rd = [sim.recording.values[:, [sim.recording.columns.index(c) for c in s.columns]] for s in model.sensors]
+    return run_filter(model.body, model.sensors, sim.time, rd, EstimationOptions(**options))
+
+
+def test_on_a_linear_model_relinearising_changes_nothing():
+    """With readings linear in the state every linearisation is the same, so the relinearised state is the filter's
+    (which is then the Kalman filter): the estimates and stds agree to far below their stds."""
+    model = slider_model()
+    sim = simulate(model, SimOptions(duration=2.0, rate=50.0, seed=3))
+    plain = _run(model, sim, outlier_probability=0.0)
+    relin = _run(model, sim, outlier_probability=0.0, relinearise=7)
+    assert plain.started_frame == 0 and plain.layout.nparams > 0
+    np.testing.assert_allclose(relin.std, plain.std, rtol=1e-6)
+    assert np.max(np.abs(relin.mean - plain.mean) / plain.std) < 1e-5
+    np.testing.assert_allclose(relin.final[1], plain.final[1], rtol=1e-6, atol=1e-15)
+
+
+def test_the_arm_starts_honest_with_relinearising():
+    """Clean arm7, seed 6: without it the parameters' error/std is about 3.5 at 1-2 s; with ``relinearise = 10``
+    below 2, and no worse at the end."""
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=8.0, rate=50.0, seed=6))
+
+    def z_rms(out, t):
+        k = min(int(np.searchsorted(sim.time, t - 1e-9)), len(sim.time) - 1)
+        idx = [out.names.index(n) for n in names]
+        truth = np.array([sim.truth[k, sim.truth_columns.index(n)] for n in names])
+        return float(np.sqrt(np.mean(((out.mean[k, idx] - truth) / out.std[k, idx]) ** 2)))
+
+    plain, relin = _run(model, sim), _run(model, sim, relinearise=10)
+    names = plain.layout.params.names  # every parameter: offsets, placements, rotations
+    assert min(z_rms(plain, 1.0), z_rms(plain, 2.0)) > 3.0  # measured 3.38, 3.67
+    assert max(z_rms(relin, 1.0), z_rms(relin, 2.0)) < 2.0  # measured 1.26, 1.73
+    assert z_rms(relin, 8.0) < 1.5  # measured 0.92 (without: 2.46)
+
+
+def test_frames_before_the_calibration_starts_are_not_relinearised():
+    """The hand's sensor is missing for the first 30 frames, so no frame determines every coordinate until frame 30
+    and the parameters wait; those frames (with the consider step, not the parameters' own) are the plain
+    filter's, bit for bit, and relinearising starts after."""
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=2.0, rate=50.0, seed=2))
+    values = sim.recording.values.copy()
+    hand = [i for i, c in enumerate(sim.recording.columns) if c.startswith("hand_pose.")]
+    values[:30, hand] = np.nan
+    sim = replace(sim, recording=replace(sim.recording, values=values))
+    plain, relin = _run(model, sim), _run(model, sim, relinearise=5)
+    assert plain.started_frame == relin.started_frame == 30
+    np.testing.assert_array_equal(relin.mean[:30], plain.mean[:30])
+    np.testing.assert_array_equal(relin.std[:30], plain.std[:30])
+    assert np.max(np.abs(relin.mean[40:] - plain.mean[40:])) > 0  # relinearised from the first whole block after
+
+
+def test_the_option_is_checked():
+    assert parse_options({"relinearise": 25}).relinearise == 25
+    with pytest.raises(SpecError, match="relinearise: must be a whole number of frames >= 0"):
+        EstimationOptions(relinearise=-1)
+    with pytest.raises(SpecError, match="relinearise"):
+        parse_options({"relinearise": 2.5}, "config.toml")
