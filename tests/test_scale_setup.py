@@ -252,6 +252,7 @@ def test_the_placers_coordinate_task_settles_what_the_markers_cannot(leg_trials)
     est = np.array([res.value(f"S2.position.{c}")[-1] for c in "xyz"])
     assert np.linalg.norm(est - true["S2"]) < 0.004, est - true["S2"]
     assert any("calibration from the static trial" in n for n in res.notes)
+    assert any("the static trial determines 1 (their std" in w for w in res.summary["warnings"])
 
 
 def test_gait2354_generic_with_the_scale_setup():
@@ -267,7 +268,7 @@ def test_gait2354_generic_with_the_scale_setup():
                    ik_setup=shared(G, "subject01_Setup_IK.xml"), scale_setup=shared(G, "subject01_Setup_Scale.xml"),
                    config=Path(__file__).resolve().parents[1] / "docs" / "configs" / "gait2354_generic.toml")
     assert len([s for s in res.model.sensors if s.kind == "marker"]) == 39  # the setup's marker set was added
-    assert any("subject01_static.trc" in n and "(1 frames" in n for n in res.notes)  # 1.00-1.01 s of it
+    assert any("subject01_static.trc" in n and "(1 frame," in n for n in res.notes)  # 1.00-1.01 s of it
     ref = read_sto(shared(G, "subject01_walk1_ik_osim46.mot"))
     win = (res.time >= ref.time[0] - 1e-9) & (res.time <= ref.time[-1] + 1e-9)
 

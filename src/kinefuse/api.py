@@ -436,7 +436,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
                                                 build_layout(model.body, model.sensors, options))
         params_prior = (beta0, P_bb0)
         rms = _marker_rms(s_out, s_model)
-        notes.append(f"calibration from the static trial {srec.source} ({len(srec.time)} frames"
+        notes.append(f"calibration from the static trial {srec.source} ({len(srec.time)} frame"
+                     + ("s" if len(srec.time) != 1 else "")
                      + (f", marker RMS {rms:.4g} m)" if rms is not None else ")"))
     out = run(model.body, model.sensors, rec.time, readings, options, progress, layout=layout,
               params_prior=params_prior)

@@ -145,8 +145,17 @@ def carry_parameters(src: StateLayout, beta: np.ndarray, P_bb: np.ndarray, dst: 
     S = Ga @ P_bb @ Ga.T + dst.G.T @ src.G @ src.G.T @ dst.G
     params = replace(b, mean=b.mean + b.whiten((dst.G @ alpha)[:, None])[:, 0]) if alpha.size else b
     factor = np.linalg.cholesky(S + 1e-15 * np.eye(len(S))) if alpha.size else None
+    warnings = dst.warnings
+    sd = np.sqrt(np.clip(np.linalg.eigvalsh(S), 0.0, None)) if alpha.size else np.zeros(0)
+    settled = sd[sd < 0.5]
+    if settled.size:
+        warnings = warnings + (f"of the {sd.size} combinations the movement trial cannot determine, the static trial "
+                               f"determines {settled.size} (their std {settled.min():.2g} to {settled.max():.2g} "
+                               "of the prior's): all of them are held at the static trial's estimate and "
+                               "uncertainty, not at the prior",)
     Ag = dst.N.T @ src.G  # src's held directions that dst estimates: their prior
-    return replace(dst, params=params, alpha_factor=factor), A @ beta, A @ P_bb @ A.T + Ag @ Ag.T
+    return (replace(dst, params=params, alpha_factor=factor, warnings=warnings), A @ beta,
+            A @ P_bb @ A.T + Ag @ Ag.T)
 
 
 def build_params(body: Body, sensors: tuple[Sensor, ...], calibration: str, offset_drift: float,
