@@ -8,7 +8,7 @@ those predictions are far off; the filter then ends overconfident (the smoother,
 at one trajectory, is not). Measured (2026-12-14) on clean simulated arm7 (8 s at 50 Hz, seed 6), RMS over the
 parameters of error/std at 1 / 2 / 4 / 8 s: 3.38 / 3.67 / 3.30 / 2.46 without, 1.26 / 1.73 / 1.34 / 0.92 with
 ``relinearise = 10``; ``hand.rz`` error/std -5.70 / -4.48 / -3.75 / -4.48 without, -1.27 / -0.73 / -0.58 / -1.62
-with it, at 1.3 times the filter's time.
+with it, at 1.5 times the filter's time.
 """
 
 from __future__ import annotations

@@ -70,8 +70,8 @@ class EstimationOptions:
     on simulated arm7 (seed 6) the parameters' error/std is 1.3-1.7 at 1-2 s instead of 3.4-3.7 with 10; on
     fullbody 14 of 159 parameters end with error/std > 2 instead of 28 (largest 4.2 instead of 14.9) with 25;
     the hand lever's wrist centre drifts 15 mm in 20 s instead of 40 (error/std 4.2 instead of 17). It costs
-    1.3-1.5 times the filter's time (one linear Kalman pass over the block, and an N x N factorisation per
-    frame for the RTS means). Blocks with a re-initialisation, a Grassia flip or frames before the calibration
+    1.5-1.65 times the filter's time (interleaved runs: arm7 1.50, fullbody 1.64; one linear Kalman pass over
+    the block, and an N x N factorisation per frame for the RTS means). Blocks with a re-initialisation, a Grassia flip or frames before the calibration
     starts are left as they are"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation

@@ -29,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg.blas import dtrsm
 from threadpoolctl import threadpool_limits
 
 from ..model.body import Body
@@ -197,7 +198,7 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     # position 0 is the frame before the block: its posterior is the start, and it has no readings here
     trace = [FrameTrace((), True, False, (), start[0])] + [FrameTrace((), True, False, (), x) for x in xs]
     ctx = _Context(layout, time, trace, [_Frame(layout, [], True)] + list(frames), options, start=start)
-    fwd = ctx.forward(np.concatenate([start[0][None], xs]), lambda k=1: None)
+    fwd = ctx.forward(np.concatenate([start[0][None], xs]), lambda k=1: None, innovations=False)
     return fwd.X[-1].copy(), fwd.P[-1].copy(), fwd.D[-1].copy()
 
 
@@ -237,7 +238,9 @@ class _Context:
             out[: 3 * self.layout.n] = 0.0
         return out
 
-    def forward(self, nominal: np.ndarray, tick) -> _Forward:
+    def forward(self, nominal: np.ndarray, tick, innovations: bool = True) -> _Forward:
+        """The forward Kalman pass with every frame's readings linearised at ``nominal``; ``innovations``: also
+        the normalised innovations (the reported consistency figures)."""
         L, T = self.layout, len(self.time)
         g = L.G.shape[1]
         fw = _Forward(T, L.size, g)
@@ -258,16 +261,18 @@ class _Context:
                 S = HP @ H.T + np.eye(frame.m)
                 Lc = np.linalg.cholesky(S)
                 w = solve_triangular(Lc, nu, lower=True)
-                B = solve_triangular(Lc, HP, lower=True)
-                X = X + B.T @ w
-                P = P - B.T @ B
+                # Bᵀ = (L⁻¹ H P)ᵀ solved from the right on the Fortran-ordered (H P)ᵀ (no copy; as map_update)
+                Bt = dtrsm(1.0, Lc, HP.T, side=1, lower=1, trans_a=1)
+                X = X + Bt @ w
+                P = P - Bt @ Bt.T
                 P = (P + P.T) / 2
                 if g and frame.use_params:
-                    D = D - B.T @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
+                    D = D - Bt @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
                 fw.nis[k], fw.dof[k] = float(w @ w), frame.m
-                Sd, nu_w = frame.unwhiten_diag(S), frame.unwhiten(nu)
-                for key, sub in group_rows(frame, self.groups):
-                    inn[key] += float(np.sum(nu_w[sub] ** 2 / Sd[sub]))
+                if innovations:
+                    Sd, nu_w = frame.unwhiten_diag(S), frame.unwhiten(nu)
+                    for key, sub in group_rows(frame, self.groups):
+                        inn[key] += float(np.sum(nu_w[sub] ** 2 / Sd[sub]))
             fw.X[k], fw.P[k], fw.D[k] = X, P, D
             tick()
         fw.innovation_sq = inn
