@@ -118,7 +118,8 @@ def test_a_scale_setup_reads_with_its_files_beside_it(tmp_path):
 
 def test_the_shared_gait2354_scale_setup_reads():
     s = read_scale_setup(shared(G, "subject01_Setup_Scale.xml"))
-    assert s.static_file == shared(G, "subject01_static.trc") and s.marker_set_file == shared(G, "gait2354_Scale_MarkerSet.xml")
+    assert s.static_file == shared(G, "subject01_static.trc")
+    assert s.marker_set_file == shared(G, "gait2354_Scale_MarkerSet.xml")
     w = s.placer.marker_weights
     assert len(w) == 39 and w["R_ASIS"] == 1000 and w["R_Toe_Tip"] == 1000 and w["R_Thigh_Upper"] == 1
     assert s.placer.coordinate_tasks["lumbar_extension"] == CoordinateTask(1000.0, "manual_value", 0.0)
@@ -147,7 +148,8 @@ def test_files_that_are_not_scale_setups_are_refused_in_one_line(tmp_path):
 def test_the_static_model_keeps_the_movement_models_sensors_in_order():
     model = leg_model()
     placer = IKSetup("placer", {"T0": 1000.0, "T1": 1.0, "S0": 4.0, "S1": 1.0, "S2": 1.0},
-                     {"knee": CoordinateTask(100.0, "manual_value", 0.1), "hip": CoordinateTask(1.0, "default_value", 0.0)},
+                     {"knee": CoordinateTask(100.0, "manual_value", 0.1),
+                      "hip": CoordinateTask(1.0, "default_value", 0.0)},
                      None, None, None)
     sm, readings, unused, notes = static_model(model, placer, scale=0.01)
     names = [s.name for s in model.sensors]
@@ -160,7 +162,8 @@ def test_the_static_model_keeps_the_movement_models_sensors_in_order():
     assert any("T2" in n for n in notes) and any("hip" in n for n in notes)  # 'hip' is no coordinate of the leg
     # the parameters are the movement model's, in the same order
     opts = EstimationOptions()
-    assert build_layout(sm.body, sm.sensors, opts).params.names == build_layout(model.body, model.sensors, opts).params.names
+    names = build_layout(model.body, model.sensors, opts).params.names
+    assert build_layout(sm.body, sm.sensors, opts).params.names == names
 
 
 def test_carrying_parameters_into_a_layout_that_holds_more_keeps_every_value():

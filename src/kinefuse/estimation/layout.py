@@ -64,9 +64,9 @@ class StateLayout:
     # (None: all n). Below n when some coordinates are never fixed by one frame's readings: with inertial
     # sensors only, the root's position.
     coordinate_rank: int | None = None
-    # (g, g) lower factor ``C`` of the held combinations' covariance when it is not the prior's (``α ~ N(0, I)``,
-    # None): after a static trial that determined them (:func:`carry_parameters`), ``α ~ N(0, C Cᵀ)`` about the
-    # prior mean that carries the static's estimate
+    # (g, g) factor ``C`` (``C Cᵀ``) of the held combinations' covariance when it is not the prior's (``α ~ N(0,
+    # I)``, None): after a static trial that determined them (:func:`carry_parameters`), ``α ~ N(0, C Cᵀ)`` about
+    # the prior mean that carries the static's estimate
     alpha_factor: np.ndarray | None = None
 
     @property
@@ -130,8 +130,10 @@ def carry_parameters(src: StateLayout, beta: np.ndarray, P_bb: np.ndarray, dst: 
     covariance ``src``'s (:attr:`StateLayout.alpha_factor`), and ``dst``'s ``(β, P_ββ)``. With the same bases
     this is ``(dst, beta, P_bb)``. The correlations between the held combinations and the rest are left out."""
     a, b = src.params, dst.params
-    if a.names != b.names or not np.array_equal(a.std, b.std) or not np.array_equal(a.mean, b.mean) or \
-            (a.factor is None) != (b.factor is None) or (a.factor is not None and not np.array_equal(a.factor, b.factor)):
+    same_factor = (a.factor is None and b.factor is None) or (
+        a.factor is not None and b.factor is not None and np.array_equal(a.factor, b.factor))
+    if a.names != b.names or not np.array_equal(a.std, b.std) or not np.array_equal(a.mean, b.mean) \
+            or not same_factor:
         raise ValueError("carry_parameters: the two layouts estimate different parameters or priors")
     if src.N.shape == dst.N.shape and np.array_equal(src.N, dst.N):
         return dst, beta, P_bb
@@ -144,9 +146,10 @@ def carry_parameters(src: StateLayout, beta: np.ndarray, P_bb: np.ndarray, dst: 
     alpha = Ga @ beta
     S = Ga @ P_bb @ Ga.T + dst.G.T @ src.G @ src.G.T @ dst.G
     params = replace(b, mean=b.mean + b.whiten((dst.G @ alpha)[:, None])[:, 0]) if alpha.size else b
-    factor = np.linalg.cholesky(S + 1e-15 * np.eye(len(S))) if alpha.size else None
+    lam, V = np.linalg.eigh(S) if alpha.size else (np.zeros(0), None)
+    sd = np.sqrt(np.clip(lam, 0.0, None))
+    factor = V * sd if alpha.size else None  # (C Cᵀ = S, also where S is singular to rounding)
     warnings = dst.warnings
-    sd = np.sqrt(np.clip(np.linalg.eigvalsh(S), 0.0, None)) if alpha.size else np.zeros(0)
     settled = sd[sd < 0.5]
     if settled.size:
         warnings = warnings + (f"of the {sd.size} combinations the movement trial cannot determine, the static trial "

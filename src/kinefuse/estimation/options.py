@@ -71,8 +71,9 @@ class EstimationOptions:
     fullbody 14 of 159 parameters end with error/std > 2 instead of 28 (largest 4.2 instead of 14.9) with 25;
     the hand lever's wrist centre drifts 15 mm in 20 s instead of 40 (error/std 4.2 instead of 17). It costs
     1.5-1.65 times the filter's time (interleaved runs: arm7 1.50, fullbody 1.64; one linear Kalman pass over
-    the block, and an N x N factorisation per frame for the RTS means). Blocks with a re-initialisation, a Grassia flip or frames before the calibration
-    starts are left as they are"""
+    the block, and an N x N factorisation per frame for the RTS means). Blocks with a re-initialisation, a
+    Grassia flip or frames before the calibration starts are left as they are. Not the default: it slows the
+    filter, and the tests built on the plain filter's drift would need new premises (see the issue 3 note)"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
@@ -107,7 +108,8 @@ class EstimationOptions:
         if self.observability not in OBSERVABILITY:
             raise SpecError(f"estimation option observability: must be frame, bias or window, got {self.observability!r}")
         if not isinstance(self.relinearise, int) or self.relinearise < 0:
-            raise SpecError(f"estimation option relinearise: must be a whole number of frames >= 0, got {self.relinearise!r}")
+            raise SpecError("estimation option relinearise: must be a whole number of frames >= 0, got "
+                            f"{self.relinearise!r}")
         if not 0.0 <= self.parameter_jacobian_at_prediction <= 1.0:
             raise SpecError("estimation option parameter_jacobian_at_prediction: must be between 0 and 1, got "
                             f"{self.parameter_jacobian_at_prediction!r}")

@@ -188,7 +188,8 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     from ``start`` with every frame's readings linearised there gives the returned ``(X, P, D)``."""
     Xp, Xf, Pp, Pf = passed
     xs = Xf.copy()
-    for j in range(len(frames) - 2, -1, -1):  # the means of the RTS pass: x_j + P_j Aᵀ P̃⁻¹ (x_{j+1} − x̃_{j+1})
+    # the means of the RTS pass: x_j + P_j Aᵀ P̃⁻¹ (x_{j+1} − x̃_{j+1})
+    for j in range(len(frames) - 2, -1, -1):
         try:
             v = cho_solve(cho_factor(Pp[j + 1], lower=True, check_finite=False), xs[j + 1] - Xp[j + 1],
                           check_finite=False)

@@ -1,5 +1,6 @@
 """OpenSim inverse-kinematics setup files (``--ik-setup FILE``): marker weights as noise, coordinate tasks as
-priors.
+priors; and OpenSim scale setups (``--scale-setup FILE``), whose marker placer's task set fits the static trial
+the same way (:func:`read_scale_setup`, :func:`static_model`).
 
 OpenSim's InverseKinematicsTool minimises, per frame, ``Σ_i w_i |x_i − x̂_i|² + Σ_c w_c (θ_c − θ̄_c)²`` over the
 markers and coordinates of its ``IKTaskSet``. kinefuse's per-frame cost is ``Σ |r|² / σ²`` for every reading, so
@@ -229,7 +230,8 @@ def unused_markers(model: Model, setup: IKSetup) -> set[str]:
     return {s.name for s in model.sensors if s.kind == "marker" and setup.marker_weights.get(s.name, 0.0) <= 0}
 
 
-def static_model(model: Model, placer: IKSetup, scale: float = 0.01) -> tuple[Model, dict[str, float], set[str], list[str]]:
+def static_model(model: Model, placer: IKSetup, scale: float = 0.01
+                 ) -> tuple[Model, dict[str, float], set[str], list[str]]:
     """``model`` (the movement trial's, after :func:`apply_ik_setup`) as a static trial fitted by OpenSim's
     marker placer sees it: markers with noise ``scale / √w`` of the placer's weights, a ``<coord>_task``
     goniometer per placer coordinate task (those the movement trial has too take the placer's weight, the others
@@ -240,7 +242,7 @@ def static_model(model: Model, placer: IKSetup, scale: float = 0.01) -> tuple[Mo
     if not raw.get("segments"):
         raise SpecError(f"{placer.source}: --scale-setup needs a model built from a spec (TOML or .osim)")
     owner = _coordinate_owners(raw)
-    sensors, readings, unused = raw.get("sensors", []), {}, set()
+    sensors, readings, unused, left = raw.get("sensors", []), {}, set(), []
     have = {s["name"] for s in sensors}
     for s in sensors:
         name = s["name"]
@@ -250,6 +252,7 @@ def static_model(model: Model, placer: IKSetup, scale: float = 0.01) -> tuple[Mo
                 s["noise"] = scale / float(np.sqrt(w))
             else:
                 unused.add(name)
+                left.append(name)
         elif s.get("type") == "goniometer" and name.endswith("_task") and s.get("coord") == name[: -len("_task")]:
             task = placer.coordinate_tasks.get(s["coord"])
             if task is None:
@@ -271,7 +274,6 @@ def static_model(model: Model, placer: IKSetup, scale: float = 0.01) -> tuple[Mo
         readings[f"{name}.angle"] = owner[c][1] if task.value_type == "default_value" else task.value
     raw["sensors"] = sensors
     notes = []
-    left = sorted(n for n in unused if n not in readings and not n.endswith("_task"))
     if left:
         notes.append(f"{placer.source}: {len(left)} marker(s) without a marker-placer task of weight > 0 are not "
                      f"used in the static trial: {', '.join(left)}")
