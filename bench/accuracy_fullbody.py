@@ -3,9 +3,10 @@
     python bench/accuracy_fullbody.py [--duration 20] [--rate 60] [--seed 1] [--no-miscalibration] [--model fullbody]
                                        [--method filter|smoother] [--held-at-truth] [key=value ...]
 
-Prints, per rotational coordinate, the RMSE over the second half (deg) and error/std, the marker-placement
-error of the prior and of the final estimate, and the parameters whose error/std exceeds 2. This is the
-measurement behind the fullbody notes on issue 3 (not a speed benchmark).
+Prints, per rotational coordinate, the RMSE over the second half (deg), error/std and the mean reported std
+(deg), the marker-placement error of the prior and of the final estimate, and the parameters whose error/std
+exceeds 2. This is the measurement behind the fullbody notes on issue 3 and docs/error_bars.md (not a speed
+benchmark).
 """
 
 from __future__ import annotations
@@ -48,13 +49,13 @@ def main() -> None:
     body = model.body
     print(f"{len(sim.time)} frames, {res.summary['frames_per_second']:.0f} frames/s, "
           f"{res.summary['iterations_per_frame']:.2f} LM iterations per frame")
-    print("coordinate: RMSE over the second half (deg) / error/std")
+    print("coordinate: RMSE over the second half (deg) / error/std / mean reported std (deg)")
     for c in body.coord_names:
         if body.coord_translational[body.coord_index(c)]:
             continue
         e = res.value(c) - truth(c)
         print(f"  {c:18s} {np.degrees(np.sqrt(np.mean(e[late] ** 2))):6.2f} / "
-              f"{np.sqrt(np.mean((e / res.std(c))[late] ** 2)):5.2f}")
+              f"{np.sqrt(np.mean((e / res.std(c))[late] ** 2)):5.2f} / {np.degrees(np.mean(res.std(c)[late])):5.2f}")
     names = res.output.layout.params.names
     pos = [n for n in names if ".position." in n]
     prior = np.array([model.sensor(n.split(".")[0]).mean["xyz".index(n[-1])] - truth(n)[0] for n in pos])
