@@ -111,6 +111,7 @@ def test_a_scale_setup_reads_with_its_files_beside_it(tmp_path):
     assert s.static_file == tmp_path / "static.trc"  # the placer's marker_file, relative to the setup's folder
     assert s.marker_set_file == tmp_path / "markers.xml"
     assert s.placer.time_range == (1.0, 1.01) and s.placer_applied
+    assert s.model_file == tmp_path / "generic.osim"
     # without the placer's own marker_file, the scaler's
     s2 = read_scale_setup(write_scale_setup(tmp_path / "b.xml", {"T0": 1}, marker_file=None))
     assert s2.static_file == tmp_path / "static_for_scaling.trc"
@@ -255,6 +256,7 @@ def test_the_placers_coordinate_task_settles_what_the_markers_cannot(leg_trials)
     est = np.array([res.value(f"S2.position.{c}")[-1] for c in "xyz"])
     assert np.linalg.norm(est - true["S2"]) < 0.004, est - true["S2"]
     assert any("calibration from the static trial" in n for n in res.notes)
+    assert not any("the setup is for the generic model" in n for n in res.notes)  # (a loaded Model: no name)
     assert any("the static trial determines 1 (their std" in w for w in res.summary["warnings"])
 
 
@@ -272,6 +274,7 @@ def test_gait2354_generic_with_the_scale_setup():
                    config=Path(__file__).resolve().parents[1] / "docs" / "configs" / "gait2354_generic.toml")
     assert len([s for s in res.model.sensors if s.kind == "marker"]) == 39  # the setup's marker set was added
     assert any("subject01_static.trc" in n and "(1 frame," in n for n in res.notes)  # 1.00-1.01 s of it
+    assert not any("the setup is for the generic model" in n for n in res.notes)  # gait2354_simbody.osim itself
     ref = read_sto(shared(G, "subject01_walk1_ik_osim46.mot"))
     win = (res.time >= ref.time[0] - 1e-9) & (res.time <= ref.time[-1] + 1e-9)
 
@@ -297,3 +300,11 @@ def test_cli_scale_setup_errors_in_one_line(tmp_path):
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "scale.xml: the ScaleTool has no MarkerPlacer" in lines[0], p.stderr
+
+
+def test_a_setup_for_another_model_is_noted(leg_trials, tmp_path):
+    sim, static, setup, _ = leg_trials
+    spec = tmp_path / "my_leg.toml"
+    spec.write_text(tomli_w.dumps(leg_spec()))
+    res = estimate(spec, sim.recording, static=static, scale_setup=setup)
+    assert any("the setup is for the generic model generic.osim, not my_leg.toml" in n for n in res.notes), res.notes

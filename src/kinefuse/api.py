@@ -340,11 +340,15 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     Its measurements are not used: the segment sizes are estimated, not scaled by marker distances.
     Raises :class:`SpecError` for bad input.
     """
-    scale, static_range = None, None
+    scale, static_range, setup_notes = None, None, []
     if scale_setup is not None:
         from .io.ik_setup import read_scale_setup
 
         scale = read_scale_setup(scale_setup)
+        given = None if isinstance(model, Model) else Path(str(model)).name
+        if scale.model_file is not None and given is not None and given != scale.model_file.name:
+            setup_notes.append(f"{scale.source}: the setup is for the generic model {scale.model_file.name}, not "
+                               f"{given}")
         if marker_set is None and scale.marker_set_file is not None and not isinstance(model, Model) \
                 and str(model).lower().endswith(".osim"):
             marker_set = scale.marker_set_file
@@ -390,7 +394,7 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     if not recs:
         raise SpecError("no recording given")
     rec = recs[0] if len(recs) == 1 else merge(recs)
-    notes: list[str] = []
+    notes: list[str] = list(setup_notes)
     unused: set[str] = set()  # markers the IK setup does not use in the movement trial (a static trial may)
     if ik_setup is not None:
         from .io.ik_setup import apply_ik_setup, read_ik_setup, task_readings, unused_markers

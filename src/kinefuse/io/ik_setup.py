@@ -145,6 +145,7 @@ class ScaleSetup:
     static_file: Path | None  # the MarkerPlacer's marker_file (else the ModelScaler's)
     marker_set_file: Path | None  # the GenericModelMaker's marker_set_file
     placer_applied: bool  # the MarkerPlacer's apply flag
+    model_file: Path | None = None  # the GenericModelMaker's model_file (the generic model the setup is for)
 
 
 def read_scale_setup(path: str | Path) -> ScaleSetup:
@@ -171,7 +172,9 @@ def read_scale_setup(path: str | Path) -> ScaleSetup:
     static = file_of(placer, "marker_file") or file_of(scaler, "marker_file")
     applied = (placer.findtext("apply") or "true").strip().lower() != "false"
     setup = IKSetup(str(path), markers, coords, None, None if static is None else str(static), _time_range(placer))
-    return ScaleSetup(str(path), setup, static, file_of(tool.find("GenericModelMaker"), "marker_set_file"), applied)
+    maker = tool.find("GenericModelMaker")
+    return ScaleSetup(str(path), setup, static, file_of(maker, "marker_set_file"), applied,
+                      file_of(maker, "model_file"))
 
 
 def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01, keep_unused: bool = False
