@@ -71,7 +71,8 @@ class EstimationOptions:
     fullbody 14 of 159 parameters end with error/std > 2 instead of 28 (largest 4.2 instead of 14.9) with 25;
     the hand lever's wrist centre drifts 15 mm in 20 s instead of 40 (error/std 4.2 instead of 17). It costs
     1.5-1.65 times the filter's time (interleaved runs: arm7 1.50, fullbody 1.64; one linear Kalman pass over
-    the block, and an N x N factorisation per frame for the RTS means). Blocks with a re-initialisation, a
+    the block, and an N x N factorisation per frame for the RTS means) and keeps 2 L covariances (N x N) in
+    memory: 25 MB for fullbody with 25. Blocks with a re-initialisation, a
     Grassia flip or frames before the calibration starts are left as they are. Not the default: it slows the
     filter, and the tests built on the plain filter's drift would need new premises (see the issue 3 note)"""
     outlier_probability: float = 1e-6
