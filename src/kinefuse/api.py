@@ -436,8 +436,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         src = s_out.layout
         # the movement trial's own layout: the static's coordinate tasks may determine combinations that it
         # cannot (OpenSim's lumbar_extension = 0 in the static pose), which it then holds at the static's value
-        layout, beta0, P_bb0 = carry_parameters(src, X[src.beta], P[src.beta, src.beta],
-                                                build_layout(model.body, model.sensors, options))
+        dst = src if s_model is model else build_layout(model.body, model.sensors, options)
+        layout, beta0, P_bb0 = carry_parameters(src, X[src.beta], P[src.beta, src.beta], dst)
         params_prior = (beta0, P_bb0)
         rms = _marker_rms(s_out, s_model)
         notes.append(f"calibration from the static trial {srec.source} ({len(srec.time)} frame"

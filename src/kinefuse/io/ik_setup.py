@@ -215,11 +215,8 @@ def apply_ik_setup(model: Model, setup: IKSetup, scale: float = 0.01, keep_unuse
         if c not in owner:
             skipped.append(c)  # locked (a constant in the model) or not in the model
             continue
-        seg, default = owner[c]
-        name = f"{c}_task"
-        kept.append({"name": name, "type": "goniometer", "joint": seg, "coord": c,
-                     "noise": scale / float(np.sqrt(task.weight))})
-        readings[f"{name}.angle"] = default if task.value_type == "default_value" else task.value
+        spec, readings[f"{c}_task.angle"] = _task_goniometer(c, task, owner, scale)
+        kept.append(spec)
     if skipped:
         notes.append(f"{setup.source}: coordinate task(s) for coordinates the model does not estimate (locked or "
                      f"absent): {', '.join(skipped)}")
@@ -262,8 +259,8 @@ def static_model(model: Model, placer: IKSetup, scale: float = 0.01
                 unused.add(name)
                 readings[f"{name}.angle"] = float("nan")
             else:
-                s["noise"] = scale / float(np.sqrt(task.weight))
-                readings[f"{name}.angle"] = owner[s["coord"]][1] if task.value_type == "default_value" else task.value
+                spec, readings[f"{name}.angle"] = _task_goniometer(s["coord"], task, owner, scale)
+                s["noise"] = spec["noise"]
     absent = []
     for c, task in placer.coordinate_tasks.items():
         name = f"{c}_task"
@@ -272,9 +269,8 @@ def static_model(model: Model, placer: IKSetup, scale: float = 0.01
         if c not in owner:
             absent.append(c)
             continue
-        sensors.append({"name": name, "type": "goniometer", "joint": owner[c][0], "coord": c,
-                        "noise": scale / float(np.sqrt(task.weight))})
-        readings[f"{name}.angle"] = owner[c][1] if task.value_type == "default_value" else task.value
+        spec, readings[f"{name}.angle"] = _task_goniometer(c, task, owner, scale)
+        sensors.append(spec)
     raw["sensors"] = sensors
     notes = []
     if left:
@@ -285,6 +281,16 @@ def static_model(model: Model, placer: IKSetup, scale: float = 0.01
                      f"estimate (locked or absent): {', '.join(absent)}")
     new = replace(build_model(parse_spec(raw, source=model.source)), marker_set=model.marker_set)
     return new, readings, unused, notes
+
+
+def _task_goniometer(coord: str, task: CoordinateTask, owner: dict[str, tuple[str, float]], scale: float
+                     ) -> tuple[dict, float]:
+    """The ``<coord>_task`` goniometer of a coordinate task (its spec table, noise ``scale / √w``) and the value
+    it reads at every frame (the coordinate's default, or the task's manual value)."""
+    seg, default = owner[coord]
+    spec = {"name": f"{coord}_task", "type": "goniometer", "joint": seg, "coord": coord,
+            "noise": scale / float(np.sqrt(task.weight))}
+    return spec, default if task.value_type == "default_value" else task.value
 
 
 def _coordinate_owners(raw: dict) -> dict[str, tuple[str, float]]:
