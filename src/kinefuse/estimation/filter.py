@@ -312,10 +312,10 @@ def run_filter(
         # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))
         # moved; the reported covariance adds D Dᵀ, so the error bars include what the data cannot tell.
         D = np.zeros((layout.size, layout.G.shape[1]))
-        block: list | None = None  # relinearise: [start (X, P, D) after the frame before, frames, estimates, usable]
+        block: tuple | None = None  # relinearise: (start (X, P, D) after the frame before, frames, their passes)
         for k in range(T):
             if options.relinearise and k > 0 and block is None:
-                block = [(X.copy(), P.copy(), D.copy()), [], [], True]
+                block = ((X.copy(), P.copy(), D.copy()), [], [])
             if k > 0:
                 dt = time[k] - time[k - 1]
                 X, P = predict(layout, X, P, dt, jerk_var, beta_rate if started else None)
@@ -407,20 +407,20 @@ def run_filter(
                 D = D - P @ (H.T @ (H @ D + frame.alpha_jacobian(X_lin)))  # (N x g products: g << m)
             X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
             if block is not None:
-                block[3] = block[3] and frame.use_params and not (reinit_now or diverged or flipped)
-                if block[3]:
-                    block[1].append(frame)
-                    block[2].append((X_pred, X, P_pred, P))
-                if len(block[1]) == options.relinearise or not block[3]:
-                    if block[3]:
+                start, frames, passes = block
+                if not frame.use_params or reinit_now or diverged or flipped:
+                    block = None  # (a block with this frame is left as the filter has it)
+                else:
+                    frames.append(frame)
+                    passes.append((X_pred, X, P_pred, P))
+                    if len(frames) == options.relinearise:
                         from .smoother import relinearise_block  # (the smoother's step, on this block)
 
-                        passed = tuple(np.array(a) for a in zip(*block[2]))
-                        X, P, D = relinearise_block(layout, time[k - len(block[1]) : k + 1], block[1], passed,
-                                                    block[0], options)
+                        X, P, D = relinearise_block(layout, time[k - len(frames) : k + 1], frames,
+                                                    tuple(np.array(a) for a in zip(*passes)), start, options)
                         X, P, D, more = reparameterise(layout, X, P, D, rblocks)
                         flipped = list(flipped) + list(more)
-                    block = None
+                        block = None
             if trace is not None:
                 trace.append(FrameTrace(tuple(i for i, _ in frame.present), frame.use_params, diverged,
                                         tuple(flipped), X.copy()))
