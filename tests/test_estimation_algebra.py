@@ -560,3 +560,27 @@ def test_stalled_keeps_the_best_point():
     assert res.status is Status.STALLED
     assert all(e["candidate_cost"] > e["cost"] for e in res.log)
     assert np.array_equal(res.X, prob.x0)
+
+
+def test_the_updates_cholesky_is_scipys_and_refuses_an_indefinite_matrix():
+    """map_update factors its m x m matrices with LAPACK directly (update._cholesky, _cho_solve): the same floats
+    as scipy's cho_factor / cho_solve, and LinAlgError for a matrix that is not positive definite, as theirs."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    from kinefuse.estimation.update import _cho_solve, _cholesky
+
+    rng = np.random.default_rng(3)
+    for m in (1, 7, 117):
+        A = rng.standard_normal((m, m))
+        S = A @ A.T + np.eye(m)
+        b, B = rng.standard_normal(m), rng.standard_normal((m, 4))
+        c, ref = _cholesky(S), cho_factor(S, lower=True)
+        assert np.array_equal(np.tril(c), np.tril(ref[0]))
+        assert np.array_equal(_cho_solve(c, b), cho_solve(ref, b))
+        assert np.array_equal(_cho_solve(c, B), cho_solve(ref, B))
+        assert np.allclose(np.tril(c) @ np.tril(c).T, S, rtol=1e-12, atol=1e-12 * m)
+    S = np.diag([1.0, -1.0, 2.0])
+    with pytest.raises(np.linalg.LinAlgError):
+        _cholesky(S)
+    with pytest.raises(np.linalg.LinAlgError):
+        cho_factor(S, lower=True)

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.blas import dtrsm
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 COST_ROUNDING = 1e-13
 """a step is accepted when ``E_new <= E + COST_ROUNDING * max(E, 1)`` (E's own rounding)"""
@@ -46,6 +46,23 @@ test_magnetometer_bias 0.15-0.7 (where the chord would cost steps)"""
 
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
+
+
+def _cholesky(S: np.ndarray) -> np.ndarray:
+    """The lower Cholesky factor of ``S`` in the lower triangle of a copy (the upper triangle is ``S``'s), by
+    LAPACK's dpotrf directly: scipy's ``cho_factor`` adds checks and wrapping that cost about as much as the
+    factorisation itself at these sizes (m of 20 to 150), and an update makes three or four of them. Raises
+    ``LinAlgError`` where ``S`` is not positive definite, as ``cho_factor`` does."""
+    c, info = dpotrf(S, lower=1, clean=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"{info}-th leading minor not positive definite" if info > 0 else
+                                    f"dpotrf: illegal value in argument {-info}")
+    return c
+
+
+def _cho_solve(c: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``S⁻¹ b`` from :func:`_cholesky`'s factor (LAPACK dpotrs)."""
+    return dpotrs(c, b, lower=1)[0]
 
 
 class Status(enum.Enum):
@@ -123,9 +140,12 @@ def map_update(
     HP = initial[2] if initial is not None and len(initial) > 2 else H @ P_pred
     HP0 = HP
     M = HP @ H.T  # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
-    S0 = M + np.eye(r.size)
-    c0 = cho_factor(S0, lower=True)
-    nis = float(r @ cho_solve(c0, r, check_finite=False))  # (c0's factorisation checked the input)
+    S0 = M.copy()
+    S0.flat[:: r.size + 1] += 1.0  # (+ I)
+    if not np.isfinite(S0).all():  # (checked once: every later matrix is built from this one's input)
+        raise ValueError("array must not contain infs or NaNs")
+    c0 = _cholesky(S0)
+    nis = float(r @ _cho_solve(c0, r))
     innovation, S_diag = r.copy(), np.diag(S0).copy()
     cost = float(r @ r)
     lam = lambda0
@@ -146,14 +166,15 @@ def map_update(
             HP = H @ P_pred
             M = HP @ H.T
             Hs = H
-        S = M / a + np.eye(r.size)
+        S = M / a
+        S.flat[:: r.size + 1] += 1.0  # (+ I)
         try:
-            cS = cho_factor(S, lower=True, check_finite=False)  # (finite: from S0's checked input)
+            cS = _cholesky(S)
         except np.linalg.LinAlgError:
             status = Status.STALLED
             break
         HPg = HP @ g
-        t = cho_solve(cS, HPg, check_finite=False) / a
+        t = _cho_solve(cS, HPg) / a
         dy = (g - Hs.T @ t) / a
         dx = P_pred @ dy
         x_new, y_new = x + dx, y + dy
@@ -206,7 +227,7 @@ def map_update(
     # posterior at the optimum (eq. 14 in Woodbury form), or with the Jacobian at the prediction
     if covariance_at_prediction:
         H, HP = H0, HP0
-        L = c0[0]  # the factor of S = H P̃ Hᵀ + I at the prediction, computed above (its lower triangle)
+        L = c0  # the factor of S = H P̃ Hᵀ + I at the prediction, computed above (its lower triangle)
     else:
         HP = H @ P_pred
         L = np.linalg.cholesky(HP @ H.T + np.eye(r.size))
