@@ -7,7 +7,8 @@
    curvature) the filter drifts far outside its error bars; the smoother does not.
 3. On the simulated arm its joint angles are more accurate than the filter's and its error bars honest, and
    ``kinefuse estimate --method smoother`` writes the same files with the method recorded.
-4. It refuses, with one line, a trial whose covariances would not fit in memory.
+4. It refuses, with one line, a trial whose covariances would not fit in memory; beyond ``STORE_BYTES`` it keeps
+   them at checkpoints only, with the same floats as when it keeps them all, in memory that grows as sqrt(T).
 """
 
 from __future__ import annotations
@@ -212,6 +213,40 @@ def test_a_trial_too_big_for_memory_is_refused(arm_sim, monkeypatch):
     with pytest.raises(SpecError, match=r"--method smoother: 500 frames of \d+ states need .* GB") as e:
         estimate(model, sim.recording, method="smoother")
     assert "\n" not in str(e.value)
+
+
+def test_a_checkpointed_smoother_gives_the_same_floats_in_bounded_memory(monkeypatch):
+    """Beyond STORE_BYTES the forward pass keeps its covariances only at every K-th frame and the backward pass runs
+    each segment again from its checkpoint: every reported value and std, the ball covariances, the consistency
+    figures and the final state are those of the pass that keeps every frame's covariance, to the last bit (the
+    arm with its held combinations, a two-second dropout of one sensor, 200 frames in segments of 15)."""
+    from kinefuse.io.recording import Recording
+
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=8.0, rate=25.0, seed=5))
+    values = np.array(sim.recording.values)
+    gap = (sim.time > 3.0) & (sim.time < 5.0)
+    values[np.ix_(gap, [i for i, c in enumerate(sim.recording.columns) if c.startswith("forearm_pose.")])] = np.nan
+    rec = Recording(sim.recording.time, sim.recording.columns, values)
+    ref = estimate(model, rec, method="smoother")
+    used = []
+    segment = smoother_mod._segment
+    monkeypatch.setattr(smoother_mod, "STORE_BYTES", 1e5)
+    monkeypatch.setattr(smoother_mod, "_segment", lambda *a: used.append(segment(*a)) or used[-1])
+    res = estimate(model, rec, method="smoother")
+    assert used and used[0][0] == 15  # ceil(sqrt(200)): checkpointed
+    a, b = ref.output, res.output
+    assert a.layout.G.shape[1] == 2 and a.events[-1]["passes"] == b.events[-1]["passes"] >= 2
+    for x, y in ((a.mean, b.mean), (a.std, b.std), (a.nis, b.nis), (a.final[0], b.final[0]), (a.final[1], b.final[1])):
+        assert np.array_equal(x, y)
+    assert all(np.array_equal(a.ball_cov[k], b.ball_cov[k]) for k in a.ball_cov)
+    assert a.innovation_sq == b.innovation_sq and a.residual_sq == b.residual_sq
+    # the memory the covariances take: every frame's below the limit, checkpoints and one segment beyond it; a
+    # 10-minute fullbody trial at 100 Hz (247 states, 26 held combinations) in 0.3 GB instead of 32
+    N, g = a.layout.size, 2
+    assert used[0][1] == (14 + 15) * N * (N + g) * 8
+    K, need = segment(60_000, 247, 26)
+    assert K == 245 and need < 0.3e9 and 60_000 * 247 * 273 * 8 > 32e9
 
 
 def test_smoother_keeps_the_considered_weighting_before_the_calibration_starts():

@@ -165,6 +165,11 @@ class _Frame:
             self.measure(X)
         return self._alpha[key]
 
+    def forget(self) -> None:
+        """Drop the ``∂r/∂α`` kept from earlier evaluations (the smoother's frames live for the whole trial and
+        are evaluated once per pass: what ``measure`` kept for one pass is not needed in the next)."""
+        self._alpha.clear()
+
     def without(self, drop: set[int]) -> "_Frame":
         """The frame without the readings of the sensors ``drop`` (and without ``whiten``, which was the
         covariance of all of them)."""

@@ -18,8 +18,15 @@ carry through).
 Exponential-map coordinates are smoothed in a continuous representation (the filter's Grassia flips undone)
 and flipped back for reporting.
 
-Memory: the forward pass keeps each frame's covariance, ``T x N x N`` float64 (N states): 0.6 GB for 20 s of
-``fullbody`` at 60 Hz. :func:`run_smoother` refuses a trial that would need more than ``MAX_BYTES``.
+Memory: the backward pass needs every frame's filtered covariance ``P`` (N x N, N states) and sensitivity to the
+held combinations ``D`` (N x g): ``T N (N + g)`` float64 in all, 0.6 GB for 20 s of ``fullbody`` at 60 Hz and
+32 GB for 10 minutes at 100 Hz. Up to ``STORE_BYTES`` the forward pass keeps them all. Beyond, it is checkpointed
+(Griewank's classic trade of time for memory): it keeps the state after every ``K``-th frame (``K`` about
+``sqrt(T)``) and the covariances of one segment of ``K`` frames at a time, and the backward pass, on reaching a
+segment, runs the forward pass over it again from its checkpoint. The result is the same to the last bit (the
+pass is a function of that state and the trajectory); it costs one more forward pass per Gauss-Newton pass, and
+``2 sqrt(T) N (N + g)`` floats: 0.3 GB for those 10 minutes of fullbody. The means, ``(T, N)``, are kept whole.
+:func:`run_smoother` refuses a trial that would need more than ``MAX_BYTES`` even so.
 """
 
 from __future__ import annotations
@@ -43,7 +50,11 @@ from .process import beta_drift_rate, jerk_variances, predict, predict_rows
 from .reparam import flip, reparameterise, rotation_blocks
 
 MAX_BYTES = 8e9
-"""the most memory the forward pass's covariances may take (bytes)"""
+"""the most memory the forward pass's covariances and sensitivities may take (bytes)"""
+
+STORE_BYTES = 2e9
+"""above this (``T N (N + g)`` float64), the forward pass keeps the covariances at checkpoints only (see the
+module docstring)"""
 
 Progress = Callable[[int, int], None]
 
@@ -57,13 +68,15 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
     with threadpool_limits(1):
         layout = layout or build_layout(body, sensors, options)
         N = layout.size
-        need = float(T) * N * N * 8
+        segment, need = _segment(T, N, layout.G.shape[1])
         if need > MAX_BYTES:
             raise SpecError(f"--method smoother: {T} frames of {N} states need {need / 1e9:.1f} GB for the "
                             f"covariances (the limit is {MAX_BYTES / 1e9:.0f} GB); use --method filter or a shorter "
                             "trial")
         passes = options.smoother_passes
-        total = T * (2 + 2 * passes)  # the filter, up to `passes` forward and backward passes, the residuals
+        # the filter, up to `passes` forward and backward passes (each backward pass of a checkpointed trial
+        # with the forward pass again), the residuals
+        total = T * (2 + (3 if segment else 2) * passes)
         done = [0]
 
         def tick(k: int = 1) -> None:
@@ -88,7 +101,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
         ctx = _Context(layout, time, trace, frames, options, params_prior)
         changes: list[float] = []
         for _ in range(passes):
-            fwd = ctx.forward(nominal, tick)
+            fwd = ctx.forward(nominal, tick, segment=segment)
             smoothed, change = ctx.backward(fwd, nominal, tick, out=None)
             del fwd  # T x N x N: never two at once
             changes.append(change)
@@ -97,7 +110,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
                 break
         # the reported estimate: one more forward-backward pass at the converged trajectory gives its
         # covariance (and, were it to move, a last Gauss-Newton step)
-        fwd = ctx.forward(nominal, tick)
+        fwd = ctx.forward(nominal, tick, segment=segment)
         names = tuple(layout.kinematic_names()) + layout.params.names
         mean = np.empty((T, len(names)))
         std = np.empty((T, len(names)))
@@ -120,11 +133,21 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
     # iterations: the filter's LM iterations per frame (the smoother's passes are in `events`)
     return FilterOutput(time, names, mean, std, layout, flt.iterations, status, fwd.nis, fwd.dof,
                         res_sq, res_n, fwd.innovation_sq, flt.started_frame, seconds, ball_cov,
-                        tuple(warnings), events, dict(flt.rejected), (fwd.X[-1].copy(), fwd.P[-1].copy()),
+                        tuple(warnings), events, dict(flt.rejected), (fwd.last[0].copy(), fwd.last[1].copy()),
                         dict(flt.disturbed))
 
 
 # --------------------------------------------------------------------------------------------- internals
+
+
+def _segment(T: int, N: int, g: int) -> tuple[int, float]:
+    """``(K, bytes)``: the forward pass's segment length (0: every frame kept) and the memory its covariances and
+    sensitivities then take."""
+    per = float(N) * (N + g) * 8
+    if T * per <= min(STORE_BYTES, MAX_BYTES):
+        return 0, T * per
+    K = max(1, int(np.ceil(np.sqrt(T))))
+    return K, (-(-T // K) + K) * per
 
 
 def _block_flip(layout: StateLayout, X: np.ndarray, idx: np.ndarray, axis2: bool) -> np.ndarray:
@@ -163,16 +186,37 @@ def _unwrap(layout: StateLayout, trace: list[FrameTrace], rblocks) -> np.ndarray
 
 
 class _Forward:
-    """What the forward pass keeps per frame."""
+    """What the forward pass keeps: per frame the filtered and predicted means and the consistency figures; the
+    filtered covariances ``P`` and sensitivities ``D`` of every frame or, checkpointed (``segment`` = K > 0), of
+    the segment of K frames from ``lo``, with the state after the frame before each segment (``starts``), from
+    which ``refill`` (set by the pass) runs the pass over a segment again. Read ``P`` and ``D`` through
+    :meth:`P_at` and :meth:`D_at`, in descending frames for a checkpointed pass (each segment is then run once)."""
 
-    def __init__(self, T: int, N: int, g: int):
+    def __init__(self, T: int, N: int, g: int, segment: int = 0):
         self.X = np.empty((T, N))  # filtered means
-        self.P = np.empty((T, N, N))  # filtered covariances
         self.Xp = np.empty((T, N))  # predicted means
-        self.D = np.empty((T, N, g))  # filtered sensitivities to the held combinations
+        self.K = segment if 0 < segment < T else T
+        self.P = np.empty((self.K, N, N))  # filtered covariances of frames lo .. lo + K - 1
+        self.D = np.empty((self.K, N, g))  # filtered sensitivities to the held combinations, the same frames
+        self.lo = 0
+        self.starts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.refill: Callable[[int], None] | None = None
+        self.last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (X, P, D) after the last frame
         self.nis = np.zeros(T)
         self.dof = np.zeros(T, int)
         self.innovation_sq: dict[str, float] = {}
+
+    def P_at(self, k: int) -> np.ndarray:
+        self._hold(k)
+        return self.P[k - self.lo]
+
+    def D_at(self, k: int) -> np.ndarray:
+        self._hold(k)
+        return self.D[k - self.lo]
+
+    def _hold(self, k: int) -> None:
+        if not self.lo <= k < self.lo + self.K:
+            self.refill(k - k % self.K)
 
 
 def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame], passed: tuple[np.ndarray, ...],
@@ -200,7 +244,7 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     trace = [FrameTrace((), True, False, (), start[0])] + [FrameTrace((), True, False, (), x) for x in xs]
     ctx = _Context(layout, time, trace, [_Frame(layout, [], True)] + list(frames), options, start=start)
     fwd = ctx.forward(np.concatenate([start[0][None], xs]), lambda k=1: None, innovations=False)
-    return fwd.X[-1].copy(), fwd.P[-1].copy(), fwd.D[-1].copy()
+    return tuple(a.copy() for a in fwd.last)
 
 
 class _Context:
@@ -239,20 +283,44 @@ class _Context:
             out[: 3 * self.layout.n] = 0.0
         return out
 
-    def forward(self, nominal: np.ndarray, tick, innovations: bool = True) -> _Forward:
+    def forward(self, nominal: np.ndarray, tick, innovations: bool = True, segment: int = 0) -> _Forward:
         """The forward Kalman pass with every frame's readings linearised at ``nominal``; ``innovations``: also
-        the normalised innovations (the reported consistency figures)."""
+        the normalised innovations (the reported consistency figures); ``segment``: checkpointed in segments of
+        this many frames (0: every frame's covariance kept; see :class:`_Forward`)."""
         L, T = self.layout, len(self.time)
         g = L.G.shape[1]
-        fw = _Forward(T, L.size, g)
-        inn = {key: 0.0 for gr in self.groups for key, _ in gr}
-        X, P = self.X0.copy(), self.P0.copy()
+        fw = _Forward(T, L.size, g, segment)
+        inn = {key: 0.0 for gr in self.groups for key, _ in gr} if innovations else None
         D = np.zeros((L.size, g)) if self.D0 is None else self.D0.copy()
-        for k in range(T):
+        state = (self.X0.copy(), self.P0.copy(), D)
+        if fw.K < T:
+            fw.starts[0] = tuple(a.copy() for a in state)
+
+            def refill(k0: int) -> None:  # the pass over frames k0 .. k0 + K - 1 again, from its checkpoint
+                fw.lo = k0
+                self._pass(nominal, k0, min(k0 + fw.K, T), fw.starts[k0], fw, None, tick, again=True)
+
+            fw.refill = refill
+        fw.last = self._pass(nominal, 0, T, state, fw, inn, tick)
+        fw.innovation_sq = inn or {}
+        return fw
+
+    def _pass(self, nominal: np.ndarray, k0: int, k1: int, state: tuple[np.ndarray, np.ndarray, np.ndarray],
+              fw: _Forward, inn: dict[str, float] | None, tick, again: bool = False
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frames ``k0 .. k1 − 1`` of the forward pass from ``state`` = ``(X, P, D)`` after frame ``k0 − 1`` (the
+        first frame's prior for ``k0 = 0``); returns the state after frame ``k1 − 1``. The pass itself keeps
+        the means and consistency figures and, checkpointed, the segments' starts; ``again``: a segment run again
+        for the backward pass, which keeps only its ``P`` and ``D``."""
+        L = self.layout
+        g = L.G.shape[1]
+        X, P, D = state
+        for k in range(k0, k1):
             if k > 0:
                 X, P = self._predict(k, X, P)
                 D = self._A_rows(k, D)
-            fw.Xp[k] = X
+            if not again:
+                fw.Xp[k] = X
             frame = self.frames[k]
             if frame.m:
                 xn = nominal[k]
@@ -269,28 +337,37 @@ class _Context:
                 P = (P + P.T) / 2
                 if g and frame.use_params:
                     D = D - Bt @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
-                fw.nis[k], fw.dof[k] = float(w @ w), frame.m
-                if innovations:
+                frame.forget()
+                if not again:
+                    fw.nis[k], fw.dof[k] = float(w @ w), frame.m
+                if inn is not None:
                     Sd, nu_w = frame.unwhiten_diag(S), frame.unwhiten(nu)
                     for key, sub in group_rows(frame, self.groups):
                         inn[key] += float(np.sum(nu_w[sub] ** 2 / Sd[sub]))
-            fw.X[k], fw.P[k], fw.D[k] = X, P, D
+            if k - fw.lo >= fw.K:  # (the pass itself, checkpointed: the next segment's slots from here)
+                fw.lo = k
+            fw.P[k - fw.lo], fw.D[k - fw.lo] = P, D
+            if not again:
+                fw.X[k] = X
+                if fw.K < len(self.time) and (k + 1) % fw.K == 0 and k + 1 < len(self.time):
+                    fw.starts[k + 1] = (X.copy(), P.copy(), D.copy())
             tick()
-        fw.innovation_sq = inn
-        return fw
+        return X, P, D
 
     def backward(self, fw: _Forward, nominal: np.ndarray, tick, out) -> tuple[np.ndarray, float]:
         """The RTS pass: smoothed means (and, with ``out``, the reported values, stds and ball covariances);
         returns them and the largest move from ``nominal`` in posterior stds."""
         T = len(self.time)
         xs = np.empty_like(fw.X)
-        xs[-1], Ps, Ds = fw.X[-1], fw.P[-1], fw.D[-1]
+        # (copies: a checkpointed pass refills the slots these are read from when the next frame is in the
+        # segment before)
+        xs[-1], Ps, Ds = fw.X[-1], fw.P_at(T - 1).copy(), fw.D_at(T - 1).copy()
         change = _move(xs[-1], nominal[-1], Ps)
         if out is not None:
             self._report(T - 1, xs[-1], Ps, Ds, out)
         tick()
         for k in range(T - 2, -1, -1):
-            Pk = fw.P[k]
+            Pk, Dk = fw.P_at(k), fw.D_at(k)
             AP = self._A_rows(k + 1, Pk)  # A P_k|k
             _, Pp = self._predict(k + 1, fw.X[k], Pk)
             try:
@@ -300,7 +377,7 @@ class _Context:
             xs[k] = fw.X[k] + C @ (xs[k + 1] - fw.Xp[k + 1])
             Ps = Pk + C @ (Ps - Pp) @ C.T
             Ps = (Ps + Ps.T) / 2
-            Ds = fw.D[k] + C @ (Ds - self._A_rows(k + 1, fw.D[k]))
+            Ds = Dk + C @ (Ds - self._A_rows(k + 1, Dk))
             change = max(change, _move(xs[k], nominal[k], Ps))
             if out is not None:
                 self._report(k, xs[k], Ps, Ds, out)
@@ -320,6 +397,7 @@ class _Context:
             if not frame.m:
                 continue
             r = frame.unwhiten(frame.measure(xs[k])[0])
+            frame.forget()
             for key, sub in group_rows(frame, self.groups):
                 res_sq[key] += float(np.sum((r[sub] * frame.noise[sub]) ** 2))
                 res_n[key] += len(sub)
