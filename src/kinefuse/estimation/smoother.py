@@ -48,6 +48,7 @@ from .layout import StateLayout
 from .options import EstimationOptions
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
 from .reparam import flip, reparameterise, rotation_blocks
+from .update import _cholesky
 
 MAX_BYTES = 8e9
 """the most memory the forward pass's covariances and sensitivities may take (bytes)"""
@@ -370,8 +371,10 @@ class _Context:
             Pk, Dk = fw.P_at(k), fw.D_at(k)
             AP = self._A_rows(k + 1, Pk)  # A P_k|k
             _, Pp = self._predict(k + 1, fw.X[k], Pk)
-            try:
-                C = cho_solve(cho_factor(Pp, lower=True), AP).T  # P_k|k Aᵀ P̃⁻¹
+            try:  # C = P_k|k Aᵀ P̃⁻¹ = (A P_k|k)ᵀ L⁻ᵀ L⁻¹ (P̃ = L Lᵀ): two triangular solves from the right on the
+                # Fortran-ordered (A P)ᵀ, a quarter faster than cho_solve's at N = 247
+                Lp = _cholesky(Pp)
+                C = dtrsm(1.0, Lp, dtrsm(1.0, Lp, AP.T, side=1, lower=1, trans_a=1), side=1, lower=1, overwrite_b=1)
             except np.linalg.LinAlgError:
                 C = np.linalg.lstsq(Pp, AP, rcond=None)[0].T
             xs[k] = fw.X[k] + C @ (xs[k + 1] - fw.Xp[k + 1])
