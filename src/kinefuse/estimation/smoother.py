@@ -104,7 +104,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
         for _ in range(passes):
             fwd = ctx.forward(nominal, tick, segment=segment)
             smoothed, change = ctx.backward(fwd, nominal, tick, out=None)
-            del fwd  # T x N x N: never two at once
+            del fwd  # (its covariances: never two passes' at once)
             changes.append(change)
             nominal = smoothed
             if change < options.step_tolerance:
