@@ -13,7 +13,7 @@ from typing import Callable, Literal, Sequence
 
 import numpy as np
 
-from .estimation.filter import FilterOutput, build_layout, run_filter
+from .estimation.filter import FilterOutput, build_layout, run_filter, seen_in
 from .estimation.layout import carry_parameters
 from .estimation.options import EstimationOptions, parse_options
 from .estimation.smoother import run_smoother
@@ -436,7 +436,9 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         src = s_out.layout
         # the movement trial's own layout: the static's coordinate tasks may determine combinations that it
         # cannot (OpenSim's lumbar_extension = 0 in the static pose), which it then holds at the static's value
-        dst = src if s_model is model else build_layout(model.body, model.sensors, options)
+        seen = seen_in(readings)  # (a marker of the static trial may be missing from the movement trial)
+        dst = src if s_model is model and seen == seen_in(s_read) else build_layout(model.body, model.sensors,
+                                                                                    options, seen)
         layout, beta0, P_bb0 = carry_parameters(src, X[src.beta], P[src.beta, src.beta], dst)
         params_prior = (beta0, P_bb0)
         rms = _marker_rms(s_out, s_model)

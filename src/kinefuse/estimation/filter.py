@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time as _time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.linalg import solve_triangular
@@ -37,7 +37,7 @@ from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
 from .assemble import StackPlan, stack, stack_plan
-from .layout import StateLayout, build_params
+from .layout import ParamIndex, StateLayout, build_params
 from .observability import (coordinate_rank, describe, gyroscope_bias_directions, readable_combinations,
                             release_by_dynamics, unobservable_basis)
 from .options import EstimationOptions
@@ -87,15 +87,26 @@ class FrameTrace:
     X: np.ndarray  # the posterior mean (after any flip)
 
 
-def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions) -> StateLayout:
+def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions,
+                 seen: Sequence[bool] | None = None) -> StateLayout:
+    """The state of a trial of this model: its parameters, and which combinations of them the readings can
+    determine. ``seen``: which sensors have a reading somewhere in the trial (default: all). No reading depends
+    on the parameters of the others, so those are held with the unobservable combinations (at their prior, or a
+    static trial's estimate: :func:`.layout.carry_parameters`), named in one warning; and the analysis of what
+    the data can determine leaves those sensors out. Were they in it, a combination they would determine with
+    others (a marker cluster's turn about a joint) would be held as a whole, and the estimate of the others
+    would move these along with it."""
+    seen = None if seen is None or all(seen) else tuple(bool(x) for x in seen)
     params = build_params(body, sensors, options.calibration, options.offset_drift, options.sensor_drift)
-    N, G, desc = unobservable_basis(body, sensors, params)
+    N, G, desc = unobservable_basis(body, sensors, params, seen=seen)
     if options.observability in ("window", "bias"):
         within = gyroscope_bias_directions(sensors, params) if options.observability == "bias" else None
-        N2, G2 = release_by_dynamics(body, sensors, params, N, G, within=within)
+        N2, G2 = release_by_dynamics(body, sensors, params, N, G, within=within, seen=seen)
         if G2.shape[1] < G.shape[1]:
             N, G, desc = N2, G2, [describe(params, c) for c in readable_combinations(G2)]
-    rank = coordinate_rank(body, sensors, params)
+    if seen is not None:
+        desc = _held_unseen(params, sensors, G, seen)
+    rank = coordinate_rank(body, sensors, params, seen=seen)
     if rank < body.ncoords:
         desc = [f"one frame's readings fix only {rank} of the {body.ncoords} coordinate directions (e.g. inertial "
                 "sensors never fix the root's position); the calibration starts at the first frame that fixes "
@@ -106,6 +117,30 @@ def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOpt
                 for d in desc]
         N, G = np.eye(m), np.zeros((m, 0))
     return StateLayout(body, sensors, params, N, G, tuple(desc), rank)
+
+
+def seen_in(readings: list[np.ndarray]) -> tuple[bool, ...]:
+    """Per sensor, whether it has a whole reading in some frame of ``readings`` (one ``(T, dim)`` array per sensor,
+    NaN where missing): the ``seen`` of :func:`build_layout`."""
+    return tuple(bool(np.all(np.isfinite(z), axis=1).any()) for z in readings)
+
+
+def _held_unseen(params: ParamIndex, sensors: tuple[Sensor, ...], G: np.ndarray, seen: tuple[bool, ...]
+                 ) -> list[str]:
+    """The held combinations described, less those of only the parameters of sensors without a reading (one line
+    names those sensors instead)."""
+    unseen = {int(k) for i, _, pidx in params.sensor_slices if not seen[i] for k in pidx}
+    out = []
+    for c in readable_combinations(G):
+        support = set(np.flatnonzero(np.abs(c) >= 0.1 * np.abs(c).max()).tolist())
+        if not support <= unseen:
+            out.append(describe(params, c))
+    names = [sensors[i].name for i, _, pidx in params.sensor_slices if not seen[i] and len(pidx)]
+    if names:
+        shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
+        out.append(f"{len(names)} sensor(s) with estimated parameters have no reading in this trial ({shown}): "
+                   "their parameters are held at their prior (or at a static trial's estimate)")
+    return out
 
 
 def initial_state(layout: StateLayout, options: EstimationOptions,
@@ -274,7 +309,7 @@ def run_filter(
         raise ValueError("one readings array per sensor")
     present_mask = [np.all(np.isfinite(z), axis=1) for z in readings]
     with threadpool_limits(1):
-        layout = layout or build_layout(body, sensors, options)
+        layout = layout or build_layout(body, sensors, options, seen_in(readings))
         t_start = _time.perf_counter()  # the estimator loop (not the model analysis above)
         warnings = list(layout.warnings)
         events: list[dict] = []

@@ -9,7 +9,8 @@ information about the prior-whitened parameters ``w`` left after eliminating the
     I = Σ_t H_wᵀ (I − Π_t) H_w,    Π_t the projector onto the range of the frame's H_x,
 
 is exactly singular there, however many frames are stacked. We stack frames at random configurations,
-rates and accelerations (generic movement, all sensors present) with the parameters at their prior means,
+rates and accelerations (generic movement, every sensor present that has a reading somewhere in the trial:
+``seen``) with the parameters at their prior means,
 and take the eigenvectors of ``I`` with eigenvalues below ``tol · max`` as the unobservable basis ``G``;
 ``N`` is its orthonormal complement. A filter that relinearises every frame would otherwise gain spurious
 confidence along ``G`` and drift; we keep ``w_G = 0`` (the prior) with the prior's uncertainty.
@@ -38,14 +39,16 @@ def _random_state(body: Body, rng: np.random.Generator) -> tuple[np.ndarray, np.
     return q, rng.normal(0, 1.0, body.ncoords), rng.normal(0, 5.0, body.ncoords)
 
 
-def parameter_jacobians(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, state: FrameState
-                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-whitened ``H_x`` (m x 3n) and prior-whitened ``H_w`` (m x m_p) of every sensor at ``state``."""
+def parameter_jacobians(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, state: FrameState,
+                        seen: tuple[bool, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-whitened ``H_x`` (m x 3n) and prior-whitened ``H_w`` (m x m_p) of every sensor at ``state`` (of
+    those with ``seen`` true, when given: the sensors with a reading in the trial)."""
     kin = forward(body, state.q, state.qd, state.qdd, state.offsets, columns=True)
     means = [s.mean for s in sensors]
-    present = [(i, s.predict(body, kin, s.mean)) for i, s in enumerate(sensors)]
+    ids = [i for i in range(len(sensors)) if seen is None or seen[i]]
+    present = [(i, sensors[i].predict(body, kin, sensors[i].mean)) for i in ids]
     _, Hx, Hp = stack(body, sensors, params, present, means, state, kin)
-    noise = np.concatenate([s.noise for s in sensors])[:, None]
+    noise = np.concatenate([sensors[i].noise for i in ids] + [np.zeros(0)])[:, None]
     return Hx / noise, params.whiten_columns(Hp) / noise
 
 
@@ -58,16 +61,21 @@ def _left_unexplained(Hc: np.ndarray, Hw: np.ndarray) -> np.ndarray:
 
 
 def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 30,
-                       seed: int = 0, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """``(N, G, descriptions)``: orthonormal bases of the observable and unobservable whitened parameters."""
+                       seed: int = 0, tol: float = 1e-9, seen: tuple[bool, ...] | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """``(N, G, descriptions)``: orthonormal bases of the observable and unobservable whitened parameters.
+    ``seen``: which sensors have a reading in the trial (default all); the parameters of the others, which no
+    reading depends on, are then in ``G`` (in the whitened coordinates of their prior)."""
     m_p = len(params.names)
     if m_p == 0 or not sensors:
         return np.eye(m_p), np.zeros((m_p, 0)), []
+    if seen is not None and not any(seen):  # no reading at all: nothing is observable
+        return np.zeros((m_p, 0)), np.eye(m_p), [describe(params, c) for c in readable_combinations(np.eye(m_p))]
     rng = np.random.default_rng(seed)
     info = np.zeros((m_p, m_p))
     for _ in range(frames):
         q, qd, qdd = _random_state(body, rng)
-        Hx, Hw = parameter_jacobians(body, sensors, params, FrameState(q, qd, qdd, body.offsets))
+        Hx, Hw = parameter_jacobians(body, sensors, params, FrameState(q, qd, qdd, body.offsets), seen)
         Hperp = _left_unexplained(Hx, Hw)
         info += Hperp.T @ Hperp
     evals, evecs = np.linalg.eigh(info)
@@ -87,7 +95,8 @@ def _poly(tau: np.ndarray, degree: int, half: float) -> tuple[np.ndarray, np.nda
 
 def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, N: np.ndarray, G: np.ndarray,
                         windows: int = 12, frames: int = 9, span: float = 0.4, degree: int = 5, seed: int = 2,
-                        tol: float = 1e-6, within: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        tol: float = 1e-6, within: np.ndarray | None = None, seen: tuple[bool, ...] | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """Release the combinations of ``G`` that inertial sensors determine through time.
 
     :func:`unobservable_basis` lets every frame's ``θ, θ', θ''`` move independently. For markers that is exact
@@ -101,8 +110,10 @@ def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
     rate-dependent sensors are returned unchanged.
 
     ``within`` (whitened directions, ``m_p x k``): only the combinations of ``G`` that lie in their span may be
-    released (e.g. :func:`gyroscope_bias_directions`); the rest of ``G`` stays held."""
-    if G.shape[1] == 0 or not any({"qd", "qdd"} & set(s.blocks) for s in sensors):
+    released (e.g. :func:`gyroscope_bias_directions`); the rest of ``G`` stays held. ``seen``: as in
+    :func:`unobservable_basis`."""
+    if G.shape[1] == 0 or not any({"qd", "qdd"} & set(s.blocks) for i, s in enumerate(sensors)
+                                  if seen is None or seen[i]):
         return N, G
     if within is not None and within.shape[1] == 0:
         return N, G
@@ -125,7 +136,7 @@ def release_by_dynamics(body: Body, sensors: tuple[Sensor, ...], params: ParamIn
         for i, s in enumerate(tau * half):
             state = FrameState(q0 + qd0 * s + qdd0 * s**2 / 2 + jerk * s**3 / 6, qd0 + qdd0 * s + jerk * s**2 / 2,
                                qdd0 + jerk * s, body.offsets)
-            Hx, Hp = parameter_jacobians(body, sensors, params, state)
+            Hx, Hp = parameter_jacobians(body, sensors, params, state, seen)
             Hc.append(Hx[:, :n] @ np.kron(eye, p0[i]) + Hx[:, n:2 * n] @ np.kron(eye, p1[i])
                       + Hx[:, 2 * n:] @ np.kron(eye, p2[i]))
             Hw.append(Hp)
@@ -158,21 +169,22 @@ def gyroscope_bias_directions(sensors: tuple[Sensor, ...], params: ParamIndex) -
 
 
 def coordinate_rank(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 5, seed: int = 1,
-                    tol: float = 1e-6) -> int:
-    """How many directions of the coordinates ``θ`` one frame's readings fix when every sensor is present, at
+                    tol: float = 1e-6, seen: tuple[bool, ...] | None = None) -> int:
+    """How many directions of the coordinates ``θ`` one frame's readings fix when every sensor is present (every
+    sensor with ``seen`` true, when given), at
     generic states (the largest rank of the whitened ``∂r/∂θ`` over ``frames`` random configurations, rates and
     accelerations; the relative tolerance is the filter's start-up test). It is ``n`` for markers and pose
     sensors that see every segment; inertial sensors never fix the root's position (``n - 3``: with the rates and
     accelerations held, the accelerometers do fix the root's heading in this test, through the direction of the
     world-frame acceleration)."""
     n = body.ncoords
-    if not sensors:
+    if not sensors or (seen is not None and not any(seen)):
         return 0
     rng = np.random.default_rng(seed)
     best = 0
     for _ in range(frames):
         q, qd, qdd = _random_state(body, rng)
-        Hx, _ = parameter_jacobians(body, sensors, params, FrameState(q, qd, qdd, body.offsets))
+        Hx, _ = parameter_jacobians(body, sensors, params, FrameState(q, qd, qdd, body.offsets), seen)
         sv = np.linalg.svd(Hx[:, :n], compute_uv=False)
         if sv.size and sv.max() > 0:
             best = max(best, int(np.sum(sv > tol * sv.max())))

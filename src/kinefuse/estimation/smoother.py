@@ -43,7 +43,7 @@ from ..model.body import Body
 from ..model.spec import SpecError
 from ..sensors.base import Sensor
 from .filter import FilterOutput, FrameTrace, _Frame, ball_blocks, build_layout, considered, group_rows, \
-    initial_state, report, residual_groups, run_filter
+    initial_state, report, residual_groups, run_filter, seen_in
 from .layout import StateLayout
 from .options import EstimationOptions
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
@@ -67,7 +67,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
     time = np.asarray(time, dtype=float)
     T = len(time)
     with threadpool_limits(1):
-        layout = layout or build_layout(body, sensors, options)
+        layout = layout or build_layout(body, sensors, options, seen_in(readings))
         N = layout.size
         segment, need = _segment(T, N, layout.G.shape[1])
         if need > MAX_BYTES:
