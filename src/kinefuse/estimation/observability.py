@@ -171,12 +171,11 @@ def gyroscope_bias_directions(sensors: tuple[Sensor, ...], params: ParamIndex) -
 def coordinate_rank(body: Body, sensors: tuple[Sensor, ...], params: ParamIndex, frames: int = 5, seed: int = 1,
                     tol: float = 1e-6, seen: tuple[bool, ...] | None = None) -> int:
     """How many directions of the coordinates ``θ`` one frame's readings fix when every sensor is present (every
-    sensor with ``seen`` true, when given), at
-    generic states (the largest rank of the whitened ``∂r/∂θ`` over ``frames`` random configurations, rates and
-    accelerations; the relative tolerance is the filter's start-up test). It is ``n`` for markers and pose
-    sensors that see every segment; inertial sensors never fix the root's position (``n - 3``: with the rates and
-    accelerations held, the accelerometers do fix the root's heading in this test, through the direction of the
-    world-frame acceleration)."""
+    sensor with ``seen`` true, when given), at generic states (the largest rank of the whitened ``∂r/∂θ`` over
+    ``frames`` random configurations, rates and accelerations; the relative tolerance is the filter's start-up
+    test). It is ``n`` for markers and pose sensors that see every segment; inertial sensors never fix the root's
+    position (``n - 3``: with the rates and accelerations held, the accelerometers do fix the root's heading in
+    this test, through the direction of the world-frame acceleration)."""
     n = body.ncoords
     if not sensors or (seen is not None and not any(seen)):
         return 0
