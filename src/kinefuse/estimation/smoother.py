@@ -101,8 +101,8 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
             frames.append(frame if tr.use_params else considered(frame, tr.X, P_beta)[0])
         ctx = _Context(layout, time, trace, frames, options, params_prior)
         changes: list[float] = []
-        for _ in range(passes):
-            fwd = ctx.forward(nominal, tick, segment=segment)
+        for _ in range(passes):  # (the means only: the sensitivities D feed nothing but the reported stds)
+            fwd = ctx.forward(nominal, tick, segment=segment, sensitivities=False)
             smoothed, change = ctx.backward(fwd, nominal, tick, out=None)
             del fwd  # (its covariances: never two passes' at once)
             changes.append(change)
@@ -284,15 +284,17 @@ class _Context:
             out[: 3 * self.layout.n] = 0.0
         return out
 
-    def forward(self, nominal: np.ndarray, tick, innovations: bool = True, segment: int = 0) -> _Forward:
+    def forward(self, nominal: np.ndarray, tick, innovations: bool = True, segment: int = 0,
+                sensitivities: bool = True) -> _Forward:
         """The forward Kalman pass with every frame's readings linearised at ``nominal``; ``innovations``: also
         the normalised innovations (the reported consistency figures); ``segment``: checkpointed in segments of
-        this many frames (0: every frame's covariance kept; see :class:`_Forward`)."""
+        this many frames (0: every frame's covariance kept; see :class:`_Forward`); ``sensitivities``: also the
+        sensitivities ``D`` to the held combinations (which the means and covariances do not depend on)."""
         L, T = self.layout, len(self.time)
-        g = L.G.shape[1]
+        g = L.G.shape[1] if sensitivities else 0
         fw = _Forward(T, L.size, g, segment)
         inn = {key: 0.0 for gr in self.groups for key, _ in gr} if innovations else None
-        D = np.zeros((L.size, g)) if self.D0 is None else self.D0.copy()
+        D = np.zeros((L.size, g)) if self.D0 is None or not sensitivities else self.D0.copy()
         state = (self.X0.copy(), self.P0.copy(), D)
         if fw.K < T:
             fw.starts[0] = tuple(a.copy() for a in state)
@@ -313,8 +315,7 @@ class _Context:
         first frame's prior for ``k0 = 0``); returns the state after frame ``k1 − 1``. The pass itself keeps
         the means and consistency figures and, checkpointed, the segments' starts; ``again``: a segment run again
         for the backward pass, which keeps only its ``P`` and ``D``."""
-        L = self.layout
-        g = L.G.shape[1]
+        g = fw.D.shape[2]
         X, P, D = state
         for k in range(k0, k1):
             if k > 0:
