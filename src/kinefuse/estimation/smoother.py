@@ -101,8 +101,8 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
             frames.append(frame if tr.use_params else considered(frame, tr.X, P_beta)[0])
         ctx = _Context(layout, time, trace, frames, options, params_prior)
         changes: list[float] = []
-        for _ in range(passes):  # (the means only: the sensitivities D feed nothing but the reported stds)
-            fwd = ctx.forward(nominal, tick, segment=segment, sensitivities=False)
+        for _ in range(passes):  # (the means only: the sensitivities D and the innovations feed only the report)
+            fwd = ctx.forward(nominal, tick, innovations=False, segment=segment, sensitivities=False)
             smoothed, change = ctx.backward(fwd, nominal, tick, out=None)
             del fwd  # (its covariances: never two passes' at once)
             changes.append(change)
