@@ -37,9 +37,9 @@ from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
 from .assemble import StackPlan, stack, stack_plan
-from .layout import ParamIndex, StateLayout, build_params
-from .observability import (coordinate_rank, describe, gyroscope_bias_directions, readable_combinations,
-                            release_by_dynamics, unobservable_basis)
+from .layout import StateLayout, build_params
+from .observability import (coordinate_rank, describe_held, gyroscope_bias_directions, release_by_dynamics,
+                            unobservable_basis)
 from .options import EstimationOptions
 from .reparam import reparameterise, rotation_blocks
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
@@ -103,9 +103,7 @@ def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOpt
         within = gyroscope_bias_directions(sensors, params) if options.observability == "bias" else None
         N2, G2 = release_by_dynamics(body, sensors, params, N, G, within=within, seen=seen)
         if G2.shape[1] < G.shape[1]:
-            N, G, desc = N2, G2, [describe(params, c) for c in readable_combinations(G2)]
-    if seen is not None:
-        desc = _held_unseen(params, sensors, G, seen)
+            N, G, desc = N2, G2, describe_held(params, sensors, G2, seen)
     rank = coordinate_rank(body, sensors, params, seen=seen)
     if rank < body.ncoords:
         desc = [f"one frame's readings fix only {rank} of the {body.ncoords} coordinate directions (e.g. inertial "
@@ -123,24 +121,6 @@ def seen_in(readings: list[np.ndarray]) -> tuple[bool, ...]:
     """Per sensor, whether it has a whole reading in some frame of ``readings`` (one ``(T, dim)`` array per sensor,
     NaN where missing): the ``seen`` of :func:`build_layout`."""
     return tuple(bool(np.all(np.isfinite(z), axis=1).any()) for z in readings)
-
-
-def _held_unseen(params: ParamIndex, sensors: tuple[Sensor, ...], G: np.ndarray, seen: tuple[bool, ...]
-                 ) -> list[str]:
-    """The held combinations described, less those of only the parameters of sensors without a reading (one line
-    names those sensors instead)."""
-    unseen = {int(k) for i, _, pidx in params.sensor_slices if not seen[i] for k in pidx}
-    out = []
-    for c in readable_combinations(G):
-        support = set(np.flatnonzero(np.abs(c) >= 0.1 * np.abs(c).max()).tolist())
-        if not support <= unseen:
-            out.append(describe(params, c))
-    names = [sensors[i].name for i, _, pidx in params.sensor_slices if not seen[i] and len(pidx)]
-    if names:
-        shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
-        out.append(f"{len(names)} sensor(s) with estimated parameters have no reading in this trial ({shown}): "
-                   "their parameters are held at their prior (or at a static trial's estimate)")
-    return out
 
 
 def initial_state(layout: StateLayout, options: EstimationOptions,

@@ -70,7 +70,7 @@ def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamInd
     if m_p == 0 or not sensors:
         return np.eye(m_p), np.zeros((m_p, 0)), []
     if seen is not None and not any(seen):  # no reading at all: nothing is observable
-        return np.zeros((m_p, 0)), np.eye(m_p), [describe(params, c) for c in readable_combinations(np.eye(m_p))]
+        return np.zeros((m_p, 0)), np.eye(m_p), describe_held(params, sensors, np.eye(m_p), seen)
     rng = np.random.default_rng(seed)
     info = np.zeros((m_p, m_p))
     for _ in range(frames):
@@ -81,7 +81,7 @@ def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamInd
     evals, evecs = np.linalg.eigh(info)
     null = evals <= tol * max(evals.max(), 1e-300)
     G, N = evecs[:, null], evecs[:, ~null]
-    return N, G, [describe(params, c) for c in readable_combinations(G)]
+    return N, G, describe_held(params, sensors, G, seen)
 
 
 def _poly(tau: np.ndarray, degree: int, half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -205,6 +205,24 @@ def readable_combinations(G: np.ndarray) -> list[np.ndarray]:
     out = np.zeros((g, G.shape[0]))
     out[:, piv] = M
     return list(out)
+
+
+def describe_held(params: ParamIndex, sensors: tuple[Sensor, ...], G: np.ndarray,
+                  seen: tuple[bool, ...] | None = None) -> list[str]:
+    """One line per held combination of ``G`` (:func:`readable_combinations`). With ``seen``, those of only the
+    parameters of sensors without a reading are left out, and one line names those sensors instead."""
+    unseen = set() if seen is None else {int(k) for i, _, pidx in params.sensor_slices if not seen[i] for k in pidx}
+    out = []
+    for c in readable_combinations(G):
+        if not unseen or not set(np.flatnonzero(np.abs(c) >= 0.1 * np.abs(c).max()).tolist()) <= unseen:
+            out.append(describe(params, c))
+    names = [] if seen is None else [sensors[i].name for i, _, pidx in params.sensor_slices
+                                     if not seen[i] and len(pidx)]
+    if names:
+        shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
+        out.append(f"{len(names)} sensor(s) with estimated parameters have no reading in this trial ({shown}): "
+                   "their parameters are held at their prior (or at a static trial's estimate)")
+    return out
 
 
 def describe(params: ParamIndex, g: np.ndarray, threshold: float = 0.1) -> str:
