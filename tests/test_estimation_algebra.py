@@ -584,3 +584,20 @@ def test_the_updates_cholesky_is_scipys_and_refuses_an_indefinite_matrix():
         _cholesky(S)
     with pytest.raises(np.linalg.LinAlgError):
         cho_factor(S, lower=True)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_map_update_takes_the_callers_products(seed):
+    """``initial`` may carry ``H P̃`` and ``H P̃ Hᵀ`` (the filter's gate has both): the update is the same floats as
+    when it computes them itself, on the nonlinear arm, with the posterior at the optimum and at the prediction."""
+    prob = Arm(seed)
+    r, H = prob.measure(prob.x0)
+    HP = H @ prob.P
+    for at_prediction in (False, True):
+        kw = dict(covariance_at_prediction=at_prediction, linearise_last_step=at_prediction, keep_log=True)
+        own = map_update(prob.x0, prob.P, prob.measure, **kw)
+        for initial in ((r, H), (r, H, HP), (r, H, HP, HP @ H.T)):
+            given = map_update(prob.x0, prob.P, prob.measure, initial=initial, **kw)
+            np.testing.assert_array_equal(given.X, own.X)
+            np.testing.assert_array_equal(given.P, own.P)
+            assert given.nis == own.nis and given.iterations == own.iterations

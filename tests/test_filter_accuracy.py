@@ -249,6 +249,34 @@ def test_a_glitching_sensor_is_rejected_and_reported():
     assert gap[275:].max() < 2.0 and gap[-25:].mean() < gap[150:175].mean()
 
 
+def test_the_gates_products_serve_the_update(monkeypatch):
+    """The gate's ``H P̃ Hᵀ``, whose blocks it tests each reading by, is the update's too (with the rows of
+    rejected readings taken out): the same estimates and rejections as when the update forms its own, to
+    rounding, on the glitching hand sensor above (25 frames with a reading rejected)."""
+    from kinefuse.estimation import filter as kf_filter
+
+    model = load_model("arm7")
+    sim = simulate(model, SimOptions(duration=4.0, rate=50.0, seed=5))
+    rec = _corrupt(sim, [model.sensor("hand_pose")], slice(100, 125), shift=np.array([0.3, 0.0, 0.0]),
+                   turn=np.array([0.0, 0.0, 1.0]))
+    readings = [rec.values[:, [rec.columns.index(c) for c in s.columns]] for s in model.sensors]
+    shared = run_filter(model.body, model.sensors, rec.time, readings)
+    gate, seen = kf_filter._gate, []
+
+    def own_products(*a, **kw):  # the gate's answer without H P̃ Hᵀ: the update computes it
+        frame, initial, dropped, with_params = gate(*a, **kw)
+        seen.append(len(initial))
+        return frame, initial[:3], dropped, with_params
+
+    monkeypatch.setattr(kf_filter, "_gate", own_products)
+    own = run_filter(model.body, model.sensors, rec.time, readings)
+    assert 4 in seen and shared.rejected == own.rejected and shared.rejected["hand_pose"] >= 25
+    # (rounding: the two sum H P̃ Hᵀ's entries in another order; the filter carries that on, in the accelerations
+    # most: 1e-8 of a std here)
+    assert np.max(np.abs(shared.mean - own.mean) / own.std) < 1e-6
+    np.testing.assert_allclose(shared.std, own.std, rtol=1e-6, atol=0)
+
+
 def test_divergence_is_detected_reported_and_recovered_from():
     """From t = 2 s every reading is 1 m away (the capture volume was re-zeroed): every reading is rejected,
     then the filter reports a divergence, re-initialises from the data and tracks again: from 1 s after the

@@ -155,15 +155,10 @@ class _Frame:
     def __init__(self, layout: StateLayout, present: list[tuple[int, np.ndarray]], use_params: bool,
                  whiten: np.ndarray | None = None):
         self.layout, self.present, self.use_params, self.whiten = layout, present, use_params, whiten
-        self.rows: list[tuple[int, slice]] = []
-        start = 0
-        for i, _ in present:
-            d = layout.sensors[i].tangent_dim
-            self.rows.append((i, slice(start, start + d)))
-            start += d
-        self.m = start
+        st = _frame_statics(layout, tuple(i for i, _ in present))
+        self.plan, self.noise, self.rates, self.rows, self.by_dim = st.plan, st.noise, st.rates, st.rows, st.by_dim
+        self.m = len(st.noise)
         self._alpha: dict[bytes, np.ndarray] = {}
-        self.plan, self.noise, self.rates = _frame_statics(layout, tuple(i for i, _ in present))
         self._anchor: tuple[float, np.ndarray] | None = None  # (w, w times the parameters' columns at the prediction)
 
     def anchor(self, weight: float, H_prediction: np.ndarray) -> None:
@@ -228,9 +223,19 @@ class _Frame:
         return r, H
 
 
-def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> tuple[StackPlan, np.ndarray, bool]:
-    """What a frame of the sensors ``ids`` needs that does not depend on the readings: the stack plan, the
-    readings' noise stds and whether the kinematics need rates (cached on the layout: most frames of a trial
+@dataclass(frozen=True, eq=False)
+class _FrameStatics:
+    """What a frame of given sensors needs that does not depend on the readings (:func:`_frame_statics`)."""
+
+    plan: StackPlan
+    noise: np.ndarray  # (m,) the readings' noise stds
+    rates: bool  # whether the kinematics need rates
+    rows: list[tuple[int, slice]]  # (sensor, its rows of the frame's residual vector)
+    by_dim: dict[int, tuple[list[int], np.ndarray]]  # reading dimension d -> (sensors, their (k, d) rows)
+
+
+def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> _FrameStatics:
+    """:class:`_FrameStatics` of a frame of the sensors ``ids`` (cached on the layout: most frames of a trial
     have the same sensors)."""
     cache = layout.__dict__.setdefault("_frame_statics", {})
     out = cache.get(ids)
@@ -239,8 +244,19 @@ def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> tuple[StackPlan
             cache.pop(next(iter(cache)))
         noise = np.concatenate([layout.sensors[i].noise for i in ids]) if ids else np.zeros(0)
         noise.setflags(write=False)
-        out = cache[ids] = (stack_plan(layout.sensors, layout.params, list(ids)), noise,
-                            any(layout.sensors[i].reads_rates for i in ids))  # else the kinematics skip them
+        rows, start = [], 0
+        groups: dict[int, tuple[list[int], list[int]]] = {}
+        for i in ids:
+            d = layout.sensors[i].tangent_dim
+            rows.append((i, slice(start, start + d)))
+            sensors, starts = groups.setdefault(d, ([], []))
+            sensors.append(i)
+            starts.append(start)
+            start += d
+        by_dim = {d: (sensors, np.array(starts, dtype=np.intp)[:, None] + np.arange(d))
+                  for d, (sensors, starts) in groups.items()}
+        out = cache[ids] = _FrameStatics(stack_plan(layout.sensors, layout.params, list(ids)), noise,
+                                         any(layout.sensors[i].reads_rates for i in ids), rows, by_dim)
     return out
 
 
@@ -513,7 +529,8 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
     their block of the predictive covariance ``H P̃ Hᵀ + A Aᵀ + I`` at the prediction, with the parameters'
     uncertainty in it even before they are estimated (``H`` then taken with their columns) and that of the
     combinations held at their prior (``A = H D + ∂r/∂α``, ``D`` their effect on the state). Returns the frame
-    kept, ``measure`` at the prediction for it, the sensors dropped, and, for a frame whose parameters are held
+    kept, ``measure`` at the prediction for it (with ``H P̃`` and, once the parameters are estimated, ``H P̃ Hᵀ``:
+    :func:`~.update.map_update`'s ``initial``), the sensors dropped, and, for a frame whose parameters are held
     (before the calibration starts), ``(r, H, ∂r/∂α)`` of the kept readings with the parameters' columns, which
     :func:`considered` takes instead of evaluating them again (else None).
 
@@ -531,33 +548,33 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
         H[:, L.beta] = 0.0
     with_params = None if full is frame else (r, Hg, full.alpha_jacobian(X))
     HP = H @ P
-    by_dim: dict[int, list[tuple[int, int]]] = {}  # reading dimension -> (sensor, first row), gated ones only
-    for i, rows in frame.rows:
-        d = rows.stop - rows.start
-        if np.isfinite(gates[d]):
-            by_dim.setdefault(d, []).append((i, rows.start))
-    dropped: list[int] = []
-    if not by_dim:  # no gate (outlier_probability = 0)
-        return frame, (r, H, HP), dropped, with_params
+    gated = {d: g for d, g in frame.by_dim.items() if np.isfinite(gates[d])}  # (all or none: p = 0 is no gate)
+    if not gated:  # no gate (outlier_probability = 0)
+        return frame, (r, H, HP), [], with_params
+    # the blocks of H P Hᵀ: of the whole product, which the update takes over, once the parameters are estimated
+    M = HP @ H.T if full is frame else None
     HgP = HP if full is frame else Hg @ P
     A = None
     if frame.layout.G.shape[1]:
         A = full.alpha_jacobian(X) + (Hg @ D if D is not None and D.shape[1] else 0.0)
-    for d, items in by_dim.items():  # every sensor of one dimension in one batch
-        idx = np.array([start + np.arange(d) for _, start in items])  # (k, d) rows
-        S = np.einsum("kin,kjn->kij", HgP[idx], Hg[idx]) + np.eye(d)
+    dropped: list[int] = []
+    for d, (sensors, idx) in gated.items():  # every sensor of one dimension in one batch; idx: (k, d) rows
+        if M is not None:
+            S = M[idx[:, :, None], idx[:, None, :]] + np.eye(d)
+        else:
+            S = np.einsum("kin,kjn->kij", HgP[idx], Hg[idx]) + np.eye(d)
         if A is not None:
             S += np.einsum("kia,kja->kij", A[idx], A[idx])
         rk = r[idx]  # S is positive definite (H P Hᵀ + A Aᵀ + I): the solve cannot fail
         nis = np.sum(rk * np.linalg.solve(S, rk[..., None])[..., 0], axis=1)
-        dropped += [items[j][0] for j in np.flatnonzero(nis > gates[d])]
+        dropped += [sensors[j] for j in np.flatnonzero(nis > gates[d])]
     if not dropped:
-        return frame, (r, H, HP), [], with_params
+        return frame, (r, H, HP) if M is None else (r, H, HP, M), [], with_params
     kept = frame.without(set(dropped))
     keep = np.concatenate([np.arange(rows.start, rows.stop) for i, rows in frame.rows if i not in dropped] + [[]])
     keep = keep.astype(int)
-    return kept, (r[keep], H[keep], HP[keep]), dropped, None if with_params is None else tuple(
-        a[keep] for a in with_params)
+    at_x = (r[keep], H[keep], HP[keep]) if M is None else (r[keep], H[keep], HP[keep], M[np.ix_(keep, keep)])
+    return kept, at_x, dropped, None if with_params is None else tuple(a[keep] for a in with_params)
 
 
 def considered(frame: _Frame, X: np.ndarray, P_beta: np.ndarray, D: np.ndarray | None = None,

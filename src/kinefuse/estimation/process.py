@@ -62,6 +62,19 @@ def predict_rows(layout: StateLayout, M: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
+_ENTRIES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _jerk_entries(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of ``Q``'s nonzero entries among the kinematic states, in ``Qj.reshape(-1)``'s
+    order (``(a, b, j)``: block row, block column, coordinate)."""
+    out = _ENTRIES.get(n)
+    if out is None:
+        a, b, j = np.meshgrid(np.arange(3), np.arange(3), np.arange(n), indexing="ij")
+        out = _ENTRIES[n] = ((a * n + j).reshape(-1), (b * n + j).reshape(-1))
+    return out
+
+
 def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_var: np.ndarray,
             beta_rate: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """``X̃ = A X``, ``P̃ = A P Aᵀ + Q`` (eqs. 6-7), using A's block structure (O(N²), not O(N³)).
@@ -78,10 +91,8 @@ def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_v
         M[s0] += dt * M[s1] + (dt * dt / 2) * M[s2]
         M[s1] += dt * M[s2]
     _, Qj = jerk_blocks(dt, jerk_var)
-    idx = (s0, s1, s2)
-    for a in range(3):
-        for b in range(3):
-            Pp[idx[a], idx[b]][np.diag_indices(n)] += Qj[a, b]
+    rows, cols = _jerk_entries(n)
+    Pp[rows, cols] += Qj.reshape(-1)  # each coordinate's 3 x 3 block (Qj[a, b, j] at (a n + j, b n + j))
     if beta_rate is not None and beta_rate.size:
         Pp[layout.beta, layout.beta] += beta_rate * dt
     return Xp, Pp

@@ -98,7 +98,8 @@ def map_update(
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
     linearise_last_step: bool = False, stop_on_contraction: bool = False, chord: bool = False,
 ) -> UpdateResult:
-    """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item. ``covariance_at_prediction``: evaluate
+    """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item and
+    ``H P̃ Hᵀ`` as a fourth. ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``).
 
@@ -139,7 +140,8 @@ def map_update(
     H0 = H
     HP = initial[2] if initial is not None and len(initial) > 2 else H @ P_pred
     HP0 = HP
-    M = HP @ H.T  # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
+    # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
+    M = initial[3] if initial is not None and len(initial) > 3 else HP @ H.T
     S0 = M.copy()
     S0.flat[:: r.size + 1] += 1.0  # (+ I)
     if not np.isfinite(S0).all():  # (checked once: every later matrix is built from this one's input)
