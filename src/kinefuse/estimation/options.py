@@ -58,8 +58,12 @@ class EstimationOptions:
     (``bench/accuracy_hand_lever.py``: +38 mm in 20 s, error/std 13), the prediction's neglects the curvature and
     it drifts the other (-16 mm); 0.7 cancels the two there (-0.4 mm, error/std 0.3; seeds 2-5 0.2-1.5, 1 and
     10 mm noise 1.6 and 0.4) and on simulated fullbody leaves 15 of 159 parameters with error/std > 2 instead of
-    27, the placements 4.4 mm from 10.6 instead of 8.1, with 3.97 LM iterations per frame instead of 3.01. The
-    weight that cancels depends on the model: no theory gives it yet, so it is not the default"""
+    27, the placements 4.4 mm from 10.6 instead of 8.1, with 3.97 LM iterations per frame instead of 3.01. On
+    the hand lever the cancelling weight is 0.66-0.78 over 36 variants (lever 5-12 cm, noise 2-10 mm, the wrist's
+    range halved or not, two seeds; 0.7 leaves -5 to +7 mm where 0 drifts +24 to +48 and 1 drifts -11 to -21).
+    But it is not one weight for every combination: on fullbody over 60 s the feet get worse as the hands get
+    better (``foot_r.ry`` RMSE 1.8, 3.2, 5.5, 8.3 deg with 0, 0.3, 0.5, 0.7, even with the weight on the marker
+    rows alone), so it is not the default (measured 2026-12-14; the issue 3 note has the commands)"""
     relinearise: int = 0
     """experimental, off by default (0): every this many frames the filter goes back over the frames since the
     last time and relinearises them by one Gauss-Newton step of their MAP problem, the smoother's step on that
