@@ -196,12 +196,14 @@ class _Frame:
     def measure(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         L = self.layout
         q, qd, qdd, beta = L.split(X)
-        p = L.parameters(beta)
-        offsets = L.offsets(p)
+        if L.nparams:
+            p = L.parameters(beta)
+            offsets, own = L.offsets(p), L.sensor_params(p)
+        else:  # nothing estimated (or all held): every parameter at its prior mean, the same in every evaluation
+            offsets, own = _at_prior(L)
         kin = forward(L.body, q, qd, qdd, offsets, columns=True, rates=self.rates)
         state = FrameState(q, qd, qdd, offsets)
-        r, Hx, Hp = stack(L.body, L.sensors, L.params, self.present, L.sensor_params(p), state, kin,
-                          self.use_params, self.plan)
+        r, Hx, Hp = stack(L.body, L.sensors, L.params, self.present, own, state, kin, self.use_params, self.plan)
         H = np.zeros((self.m, L.size))
         inv = 1.0 / self.noise[:, None]
         np.multiply(Hx, inv, out=H[:, : 3 * L.n])
@@ -232,6 +234,19 @@ class _FrameStatics:
     rates: bool  # whether the kinematics need rates
     rows: list[tuple[int, slice]]  # (sensor, its rows of the frame's residual vector)
     by_dim: dict[int, tuple[list[int], np.ndarray]]  # reading dimension d -> (sensors, their (k, d) rows)
+
+
+def _at_prior(layout: StateLayout) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The joint offsets and each sensor's parameters with every parameter at its prior mean (read-only; cached
+    on the layout)."""
+    out = layout.__dict__.get("_at_prior")
+    if out is None:
+        p = layout.parameters(np.zeros(0))
+        offsets, own = layout.offsets(p), layout.sensor_params(p)
+        for a in [offsets] + own:
+            a.setflags(write=False)
+        out = layout.__dict__["_at_prior"] = (offsets, own)
+    return out
 
 
 def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> _FrameStatics:

@@ -90,7 +90,7 @@ def forward(
     # A NaN or an infinity in the input must reach only the segments it moves, as in the recursion; the plan's
     # and the chain's 0/1 matrix products would spread it to every segment (0 * nan), so such input takes the
     # joint-by-joint path and sums down the tree level by level.
-    finite = math.isfinite(float(np.sum(q) + np.sum(qd) + np.sum(qdd) + np.sum(offsets)))
+    finite = math.isfinite(q.sum() + qd.sum() + qdd.sum() + offsets.sum())
     st = _statics(body)
     L = local_jets(body, q, qd, qdd, columns, general=not (USE_JOINT_PLAN and finite), rates=rates)
     return _assemble(body, st, L, q, qd, qdd, offsets, columns, exact=not finite, rates=rates)
