@@ -232,7 +232,7 @@ class _FrameStatics:
     plan: StackPlan
     noise: np.ndarray  # (m,) the readings' noise stds
     rates: bool  # whether the kinematics need rates
-    rows: list[tuple[int, slice]]  # (sensor, its rows of the frame's residual vector)
+    rows: tuple[tuple[int, slice], ...]  # (sensor, its rows of the frame's residual vector)
     by_dim: dict[int, tuple[list[int], np.ndarray]]  # reading dimension d -> (sensors, their (k, d) rows)
 
 
@@ -270,8 +270,10 @@ def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> _FrameStatics:
             start += d
         by_dim = {d: (sensors, np.array(starts, dtype=np.intp)[:, None] + np.arange(d))
                   for d, (sensors, starts) in groups.items()}
+        for _, idx in by_dim.values():
+            idx.setflags(write=False)
         out = cache[ids] = _FrameStatics(stack_plan(layout.sensors, layout.params, list(ids)), noise,
-                                         any(layout.sensors[i].reads_rates for i in ids), rows, by_dim)
+                                         any(layout.sensors[i].reads_rates for i in ids), tuple(rows), by_dim)
     return out
 
 
