@@ -18,6 +18,8 @@ True
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .layout import StateLayout
@@ -62,17 +64,15 @@ def predict_rows(layout: StateLayout, M: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
-_ENTRIES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-
+@functools.cache
 def _jerk_entries(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Row and column indices of ``Q``'s nonzero entries among the kinematic states, in ``Qj.reshape(-1)``'s
-    order (``(a, b, j)``: block row, block column, coordinate)."""
-    out = _ENTRIES.get(n)
-    if out is None:
-        a, b, j = np.meshgrid(np.arange(3), np.arange(3), np.arange(n), indexing="ij")
-        out = _ENTRIES[n] = ((a * n + j).reshape(-1), (b * n + j).reshape(-1))
-    return out
+    order (``(a, b, j)``: block row, block column, coordinate); read-only (cached per ``n``)."""
+    a, b, j = np.meshgrid(np.arange(3), np.arange(3), np.arange(n), indexing="ij")
+    rows, cols = (a * n + j).reshape(-1), (b * n + j).reshape(-1)
+    rows.setflags(write=False)
+    cols.setflags(write=False)
+    return rows, cols
 
 
 def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_var: np.ndarray,
