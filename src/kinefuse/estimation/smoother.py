@@ -48,7 +48,7 @@ from .layout import StateLayout
 from .options import EstimationOptions
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
 from .reparam import flip, reparameterise, rotation_blocks
-from .update import _cholesky
+from .update import _cholesky, woodbury_posterior
 
 MAX_BYTES = 8e9
 """the most memory the forward pass's covariances and sensitivities may take (bytes)"""
@@ -332,11 +332,9 @@ class _Context:
                 S = HP @ H.T + np.eye(frame.m)
                 Lc = np.linalg.cholesky(S)
                 w = solve_triangular(Lc, nu, lower=True)
-                # Bᵀ = (L⁻¹ H P)ᵀ solved from the right on the Fortran-ordered (H P)ᵀ (no copy; as map_update)
-                Bt = dtrsm(1.0, Lc, HP.T, side=1, lower=1, trans_a=1)
+                Bt, P_new = woodbury_posterior(P, HP, Lc)
                 X = X + Bt @ w
-                P = P - Bt @ Bt.T
-                P = (P + P.T) / 2
+                P = P_new
                 if g and frame.use_params:
                     D = D - Bt @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
                 frame.forget()

@@ -233,12 +233,19 @@ def map_update(
     else:
         HP = H @ P_pred
         L = np.linalg.cholesky(HP @ H.T + np.eye(r.size))
-    # Bᵀ = (L⁻¹ H P̃)ᵀ, solved from the right on (H P̃)ᵀ: that transpose of the C-ordered H P̃ is Fortran-ordered,
-    # so BLAS takes it without the copy that solve_triangular(L, H P̃) makes (half the time at N = 247)
+    _, P = woodbury_posterior(P_pred, HP, L)
+    return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r)
+
+
+def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(Bᵀ, P)``: the posterior ``P = P̃ − Bᵀ B`` (symmetrised) with ``B = L⁻¹ H P̃``, ``L`` the lower factor of
+    ``H P̃ Hᵀ + I`` (in its lower triangle; the upper one is not read) and ``HP = H P̃`` (whitened ``H``). ``Bᵀ`` is
+    solved from the right on ``(H P̃)ᵀ``: that transpose of the C-ordered ``H P̃`` is Fortran-ordered, so BLAS
+    takes it without the copy that ``solve_triangular(L, H P̃)`` makes (half the time at N = 247). ``Bᵀ L⁻¹`` is
+    the gain ``P̃ Hᵀ S⁻¹``."""
     Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1)
     P = P_pred - Bt @ Bt.T
-    P = (P + P.T) / 2
-    return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r)
+    return Bt, (P + P.T) / 2
 
 
 def information_update(X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, iterations: int = 50,
