@@ -14,6 +14,7 @@ with it, at 1.5 times the filter's time.
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,11 +62,14 @@ def test_on_a_linear_model_relinearising_changes_nothing():
     model = slider_model()
     sim = simulate(model, SimOptions(duration=2.0, rate=50.0, seed=3))
     plain = _run(model, sim, outlier_probability=0.0)
-    relin = _run(model, sim, outlier_probability=0.0, relinearise=7)
     assert plain.started_frame == 0 and plain.layout.nparams > 0
-    np.testing.assert_allclose(relin.std, plain.std, rtol=1e-6)
-    assert np.max(np.abs(relin.mean - plain.mean) / plain.std) < 1e-5
-    np.testing.assert_allclose(relin.final[1], plain.final[1], rtol=1e-6, atol=1e-15)
+    # with a lag: the state each block ends at is kept, and the filter's state is the lag's end; a frame dropped
+    # or counted twice in that bookkeeping would change the stds. A lag longer than the block too.
+    for lag in (0, 3, 11):
+        relin = _run(model, sim, outlier_probability=0.0, relinearise=7, relinearise_lag=lag)
+        np.testing.assert_allclose(relin.std, plain.std, rtol=1e-6)
+        assert np.max(np.abs(relin.mean - plain.mean) / plain.std) < 1e-5
+        np.testing.assert_allclose(relin.final[1], plain.final[1], rtol=1e-6, atol=1e-15)
 
 
 def test_the_arm_starts_honest_with_relinearising():
@@ -104,8 +108,35 @@ def test_frames_before_the_calibration_starts_are_not_relinearised():
     assert np.max(np.abs(relin.mean[40:] - plain.mean[40:])) > 0  # relinearised from the first whole block after
 
 
+def test_a_lag_brings_the_hand_levers_drift_to_the_smoothers():
+    """The one-marker hand of bench/models/hand_lever.toml (20 s at 60 Hz, no miscalibration, 5 mm noise): its
+    wrist centre ``hand.offset.z`` is told from the marker's lever only by the curvature of the wrist's motion,
+    and drifts. Measured (2026-12-15; seeds 1, 2): ``relinearise = 25`` ends +15.5 / +8.7 mm off, error/std over
+    the second half 4.21 / 2.70; with ``relinearise_lag = 25`` too +8.9 / +3.2 mm, 2.28 / 1.30 (the smoother
+    +6.8 / +2.6 mm; the plain filter +40 mm)."""
+    model = load_model(Path(__file__).resolve().parents[1] / "bench" / "models" / "hand_lever.toml")
+    name = "hand.offset.z"
+    for seed in (1, 2):
+        sim = simulate(model, SimOptions(duration=20.0, rate=60.0, seed=seed, miscalibrate=False))
+        late = sim.time >= 10.0
+        truth = sim.truth[:, sim.truth_columns.index(name)]
+        z, end = {}, {}
+        for lag in (0, 25):
+            out = _run(model, sim, relinearise=25, relinearise_lag=lag)
+            e = out.mean[:, out.names.index(name)] - truth
+            z[lag] = float(np.sqrt(np.mean((e / out.std[:, out.names.index(name)])[late] ** 2)))
+            end[lag] = float(e[-1])
+        assert z[0] > 2.4 and end[0] > 0.008, (seed, z, end)  # the drift left without the lag
+        assert z[25] < 0.65 * z[0] and z[25] < 2.5 and end[25] < 0.65 * end[0], (seed, z, end)
+
+
 def test_the_option_is_checked():
     assert parse_options({"relinearise": 25}).relinearise == 25
+    assert parse_options({"relinearise": 25, "relinearise_lag": 10}).relinearise_lag == 10
+    with pytest.raises(SpecError, match="relinearise_lag: must be a whole number of frames >= 0"):
+        EstimationOptions(relinearise=25, relinearise_lag=-1)
+    with pytest.raises(SpecError, match="relinearise_lag: needs relinearise"):
+        EstimationOptions(relinearise_lag=10)
     with pytest.raises(SpecError, match="relinearise: must be a whole number of frames >= 0"):
         EstimationOptions(relinearise=-1)
     with pytest.raises(SpecError, match="relinearise"):

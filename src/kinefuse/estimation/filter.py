@@ -466,14 +466,22 @@ def run_filter(
                 else:
                     frames.append(frame)
                     passes.append((X_pred, X, P_pred, P))
-                    if len(frames) == options.relinearise:
+                    if len(frames) == options.relinearise + options.relinearise_lag:
                         from .smoother import relinearise_block  # (the smoother's step, on this block)
 
-                        X, P, D = relinearise_block(layout, time[k - len(frames) : k + 1], frames,
-                                                    tuple(np.array(a) for a in zip(*passes)), start, options)
+                        out = relinearise_block(layout, time[k - len(frames) : k + 1], frames,
+                                                tuple(np.array(a) for a in zip(*passes)), start, options,
+                                                options.relinearise if options.relinearise_lag else None)
+                        if options.relinearise_lag:
+                            (X, P, D), at, rest = out
+                            block = (at, frames[options.relinearise:], rest)
+                        else:
+                            X, P, D = out
+                            block = None
                         X, P, D, more = reparameterise(layout, X, P, D, rblocks)
+                        if more:
+                            block = None
                         flipped = list(flipped) + list(more)
-                        block = None
             if trace is not None:
                 trace.append(FrameTrace(tuple(i for i, _ in frame.present), frame.use_params, diverged,
                                         tuple(flipped), X.copy()))

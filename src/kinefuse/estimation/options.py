@@ -78,7 +78,24 @@ class EstimationOptions:
     the block, and an N x N factorisation per frame for the RTS means) and keeps 2 L covariances (N x N) in
     memory: 25 MB for fullbody with 25. Blocks with a re-initialisation, a
     Grassia flip or frames before the calibration starts are left as they are. Not the default: it slows the
-    filter, and the tests built on the plain filter's drift would need new premises (see the issue 3 note)"""
+    filter, and the tests built on the plain filter's drift would need new premises (see the issue 3 note).
+    ``relinearise_lag`` (below) takes it to about the smoother's accuracy"""
+    relinearise_lag: int = 0
+    """experimental, with ``relinearise`` (0: none): a fixed lag. Each block is relinearised only once this many
+    frames after it have been filtered too, at the Rauch-Tung-Striebel means over the block and those frames:
+    the block's last frames are then linearised at estimates that have seen what came after them, not at their
+    own filtered ones. The filter goes on from the block and the lag's frames relinearised there; the lag's frames
+    are relinearised again with the next block. Still causal: a frame's estimate uses the readings up to it.
+    With ``relinearise = 25, relinearise_lag = 25`` the hand lever's wrist centre ends +8.9, +3.2 and +5.3 mm
+    off after 20 s (seeds 1-3; error/std over the second half 2.3, 1.3, 1.3) instead of +15.5, +8.7 and +11.1
+    without the lag (4.2, 2.7, 2.7) and +40 with the filter; the smoother ends +6.8, +2.6 and +4.3. On fullbody
+    over 60 s the placements end 4.2 mm from the truth (prior 10.6; without the lag 5.2, the filter 11.5, the
+    smoother 4.1), with 10 of 159 parameters beyond 2 stds (largest 3.7; the smoother 10, largest 4.1), and the
+    feet at 2.0-3.3 deg RMSE with error/std 0.7-1.05 (the smoother's 2.3-3.0 deg). It costs 2.4 times the
+    filter's time on fullbody (without the lag 1.7; 10 frames of lag 2.0; ``python bench/speed_relinearise.py``)
+    and keeps 2 (B + L) covariances in memory where ``relinearise`` alone keeps 2 B (50 MB for fullbody with
+    25 + 25). On arm7 it changes little (``python
+    bench/accuracy_relinearise.py``). Measured 2026-12-15; docs/error_bars.md"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
@@ -115,12 +132,18 @@ class EstimationOptions:
         if not isinstance(self.relinearise, int) or self.relinearise < 0:
             raise SpecError("estimation option relinearise: must be a whole number of frames >= 0, got "
                             f"{self.relinearise!r}")
+        if not isinstance(self.relinearise_lag, int) or self.relinearise_lag < 0:
+            raise SpecError("estimation option relinearise_lag: must be a whole number of frames >= 0, got "
+                            f"{self.relinearise_lag!r}")
+        if self.relinearise_lag and not self.relinearise:
+            raise SpecError("estimation option relinearise_lag: needs relinearise (the block size) too; got "
+                            f"relinearise_lag = {self.relinearise_lag} with relinearise = 0")
         if not 0.0 <= self.parameter_jacobian_at_prediction <= 1.0:
             raise SpecError("estimation option parameter_jacobian_at_prediction: must be between 0 and 1, got "
                             f"{self.parameter_jacobian_at_prediction!r}")
 
 
-_INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes", "relinearise"}
+_INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes", "relinearise", "relinearise_lag"}
 
 
 def parse_options(table: dict[str, Any], source: str = "<options>", base: EstimationOptions | None = None

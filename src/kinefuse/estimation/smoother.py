@@ -221,8 +221,8 @@ class _Forward:
 
 
 def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame], passed: tuple[np.ndarray, ...],
-                      start: tuple[np.ndarray, np.ndarray, np.ndarray], options: EstimationOptions
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      start: tuple[np.ndarray, np.ndarray, np.ndarray], options: EstimationOptions,
+                      commit: int | None = None):
     """The filter's state after the block of frames ``frames`` (at ``time[1:]``; all with the parameters
     estimated, no re-initialisation and no flip among them), relinearised by one Gauss-Newton step of the
     block's MAP problem (the step the smoother takes over a whole trial).
@@ -230,7 +230,12 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     ``passed``: the filter's own pass over the block, ``(X̃, X̂, P̃, P)`` per frame (predicted and posterior
     means and covariances); ``start``: ``(X, P, D)`` after the frame before the block (at ``time[0]``). The
     Rauch-Tung-Striebel means over the filter's pass give the block's smoothed trajectory; a forward Kalman pass
-    from ``start`` with every frame's readings linearised there gives the returned ``(X, P, D)``."""
+    from ``start`` with every frame's readings linearised there gives the returned ``(X, P, D)``.
+
+    ``commit`` (the option ``relinearise_lag``: the block is its first ``commit`` frames and then the lag's):
+    returns ``((X, P, D) after the last frame, (X, P, D) after frame ``commit``, the forward pass over the
+    frames after it as ``passed`` is, one ``(X̃, X̂, P̃, P)`` per frame)``: where the next block starts and the
+    pass its RTS means are taken over."""
     Xp, Xf, Pp, Pf = passed
     xs = Xf.copy()
     # the means of the RTS pass: x_j + P_j Aᵀ P̃⁻¹ (x_{j+1} − x̃_{j+1})
@@ -245,7 +250,17 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     trace = [FrameTrace((), True, False, (), start[0])] + [FrameTrace((), True, False, (), x) for x in xs]
     ctx = _Context(layout, time, trace, [_Frame(layout, [], True)] + list(frames), options, start=start)
     fwd = ctx.forward(np.concatenate([start[0][None], xs]), lambda k=1: None, innovations=False)
-    return tuple(a.copy() for a in fwd.last)
+    last = tuple(a.copy() for a in fwd.last)
+    if commit is None:
+        return last
+    # with a lag: the state after the block's first ``commit`` frames (where the next block starts), and the
+    # linear pass over the frames after them, as the filter's pass the next block's RTS means are taken over
+    at = (fwd.X[commit].copy(), fwd.P_at(commit).copy(), fwd.D_at(commit).copy())
+    rest = []
+    for j in range(commit + 1, len(frames) + 1):
+        _, Pp = ctx._predict(j, fwd.X[j - 1], fwd.P_at(j - 1))
+        rest.append((fwd.Xp[j].copy(), fwd.X[j].copy(), Pp, fwd.P_at(j).copy()))
+    return last, at, rest
 
 
 class _Context:
