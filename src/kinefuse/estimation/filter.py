@@ -36,6 +36,7 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
+from . import compiled
 from .assemble import StackPlan, stack, stack_plan
 from .layout import StateLayout, build_params
 from .observability import (coordinate_rank, describe_held, gyroscope_bias_directions, release_by_dynamics,
@@ -157,6 +158,8 @@ class _Frame:
         self.layout, self.present, self.use_params, self.whiten = layout, present, use_params, whiten
         st = _frame_statics(layout, tuple(i for i, _ in present))
         self.plan, self.noise, self.rates, self.rows, self.by_dim = st.plan, st.noise, st.rates, st.rows, st.by_dim
+        self.compiled = (None if st.compiled is None else
+                         compiled.marker_plan(st.compiled, layout, present, st.noise))
         self.m = len(st.noise)
         self._alpha: dict[bytes, np.ndarray] = {}
         self._anchor: tuple[float, np.ndarray] | None = None  # (w, w times the parameters' columns at the prediction)
@@ -195,6 +198,12 @@ class _Frame:
 
     def measure(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         L = self.layout
+        out = None
+        if self.compiled is not None:  # every reading a marker: one compiled evaluation, already whitened
+            out = compiled.evaluate(self.compiled, L, X, self.use_params)
+        if out is not None:
+            r, H, Ha = out
+            return self._finish(X, r, H, Ha)
         q, qd, qdd, beta = L.split(X)
         if L.nparams:
             p = L.parameters(beta)
@@ -213,6 +222,12 @@ class _Frame:
             Hp *= inv
             H[:, L.beta] = Hp @ L.T
             Ha = Hp @ L.T_alpha
+        return self._finish(X, r, H, Ha)
+
+    def _finish(self, X: np.ndarray, r: np.ndarray, H: np.ndarray, Ha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The whitened ``(r, H)`` decorrelated by ``whiten``, ``H_α`` kept for :meth:`alpha_jacobian`, the
+        parameters' columns blended with the anchor's."""
+        L = self.layout
         if self.whiten is not None:
             r = solve_triangular(self.whiten, r, lower=True)
             H = solve_triangular(self.whiten, H, lower=True)
@@ -234,6 +249,7 @@ class _FrameStatics:
     rates: bool  # whether the kinematics need rates
     rows: tuple[tuple[int, slice], ...]  # (sensor, its rows of the frame's residual vector)
     by_dim: dict[int, tuple[list[int], np.ndarray]]  # reading dimension d -> (sensors, their (k, d) rows)
+    compiled: tuple | None = None  # every reading a marker: the compiled evaluation's statics
 
 
 def _at_prior(layout: StateLayout) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -273,7 +289,8 @@ def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> _FrameStatics:
         for _, idx in by_dim.values():
             idx.setflags(write=False)
         out = cache[ids] = _FrameStatics(stack_plan(layout.sensors, layout.params, list(ids)), noise,
-                                         any(layout.sensors[i].reads_rates for i in ids), tuple(rows), by_dim)
+                                         any(layout.sensors[i].reads_rates for i in ids), tuple(rows), by_dim,
+                                         compiled.marker_statics(layout, ids))
     return out
 
 
@@ -323,6 +340,7 @@ def run_filter(
     present_mask = [np.all(np.isfinite(z), axis=1) for z in readings]
     with threadpool_limits(1):
         layout = layout or build_layout(body, sensors, options, seen_in(readings))
+        compiled.prepare(layout)  # (numba's import and the kernel's load, outside the timed loop)
         t_start = _time.perf_counter()  # the estimator loop (not the model analysis above)
         warnings = list(layout.warnings)
         events: list[dict] = []

@@ -1,0 +1,449 @@
+"""A frame of marker and goniometer readings evaluated by one compiled function (numba): the forward kinematics of
+the body's joint plan, the readings' residuals and their Jacobian in state coordinates, whitened, in one loop nest.
+
+What it computes is what :meth:`.filter._Frame.measure` computes through :func:`..model.kinematics.forward`
+(``rates=False``, ``columns=True``), :func:`.assemble.stack` (:meth:`..sensors.marker.Marker.evaluate_many`,
+:meth:`..sensors.goniometer.Goniometer.evaluate_many`) and the products with ``∂p/∂β`` and ``∂p/∂α``, for frames
+whose readings are all markers or goniometers (an OpenSim IK setup's coordinate tasks are goniometers): the
+same formulas, one segment, coordinate and reading at a time, instead of a few hundred small array operations,
+which were most of such a frame's time (``bench/profile_frame.py``). ``∂x/∂p`` has a few nonzero columns per
+marker (the offsets of its chain, its own placement), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T``
+only, not formed as a dense product. The results agree with the array path to rounding (the order of the
+floating-point operations differs): ``tests/test_compiled.py`` compares the two on OpenSim's and the built-in
+bodies.
+
+It takes the joints of :mod:`..model.jointplan` (hinges, Euler and custom joints with unit axes, ball, free and
+two-axis joints); the custom joints' functions are evaluated in Python first, as the plan does. A body with a
+joint the plan leaves to :meth:`..model.joints.Joint.jet`, a frame with another kind of sensor, a non-finite
+state, ``KINEFUSE_COMPILED=0`` or a missing numba take the array path. numba is imported when a layout first
+has such a frame (:func:`prepare`, before the filter's timed loop), not with kinefuse; its machine code is
+cached next to this file (``cache=True``): the first run on a machine compiles the kernel (about 4 s), later
+runs load it (about 0.35 s with the import).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model.jointplan import _values, plan_of
+from ..model.rotations import _HORNER_TABLE, _SERIES_ANGLE
+from ..sensors.goniometer import Goniometer
+from ..sensors.marker import Marker
+
+#: False: every frame takes the array path (the reference the tests compare with); the environment variable
+#: ``KINEFUSE_COMPILED=0`` sets it at import
+ENABLED = os.environ.get("KINEFUSE_COMPILED", "1") != "0"
+
+_kernel = None  # the compiled function, once built; False when numba is not there
+
+
+def _get_kernel():
+    global _kernel
+    if _kernel is None:
+        try:
+            import numba
+        except ImportError:  # pragma: no cover - numba is a dependency; kept for a broken install
+            _kernel = False
+        else:
+            global _add_row  # (compiled first: the kernel calls it, and numba resolves it when compiling the kernel)
+            _add_row = numba.njit(cache=True, nogil=True)(_add_row)
+            _kernel = numba.njit(cache=True, nogil=True)(_evaluate)
+    return _kernel
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerPlan:
+    """What the compiled evaluation needs of a frame: its :func:`marker_statics` and its readings."""
+
+    body: tuple  # the arrays of the body and its joint plan, in the kernel's argument order
+    mseg: np.ndarray  # (M,) each marker's segment
+    mrow: np.ndarray  # (M,) its first row in the frame's residual vector
+    mpos_prior: np.ndarray  # (M, 3) the markers' positions at their prior means
+    pos_flat: np.ndarray  # indices into mpos_prior.reshape(-1) of the estimated components ...
+    pos_p: np.ndarray  # ... and their indices in the parameter vector p
+    off_cols: np.ndarray  # (S*3,) index in p of each flattened joint offset, -1 where not estimated
+    own_cols: np.ndarray  # (M, 3) index in p of each marker's position component, -1 where not estimated
+    grow: np.ndarray  # (Gn,) each goniometer's row
+    gcoord: np.ndarray  # (Gn,) its coordinate
+    gpar_prior: np.ndarray  # (Gn, 2) gain and bias at their prior means
+    gpar_flat: np.ndarray  # as pos_flat and pos_p, for gpar_prior
+    gpar_p: np.ndarray
+    gown_cols: np.ndarray  # (Gn, 2) index in p of the gain and bias, -1 where not estimated
+    z: np.ndarray  # (M, 3) the markers' readings
+    gz: np.ndarray  # (Gn,) the goniometers'
+    noise: np.ndarray  # (m,) the readings' noise stds, in row order
+
+
+def body_arrays(body) -> tuple | None:
+    """The body's part of the kernel's arguments (cached on the body), or None if a joint is not planned."""
+    out = body.__dict__.get("_compiled_arrays")
+    if out is None:
+        p = plan_of(body)
+        if p.general:
+            out = ()
+        else:
+            n, S = body.ncoords, body.nsegments
+            m = len(p.segs)
+            nslot = np.zeros(m, dtype=np.int64)
+            slot = np.full((m, max(len(p.rows), 1)), -1, dtype=np.int64)
+            for i, (r, g0) in enumerate(zip(p.rows, p.start)):
+                for j in range(r):
+                    slot[j, i] = g0 + j
+                    nslot[j] = i + 1
+            tail_of = np.full(m, -1, dtype=np.int64)
+            tail_of[np.asarray(p.tail_rows, dtype=np.int64)] = np.arange(len(p.tail_rows))
+            tr_row = np.argmax(p.tr_to_seg, axis=0).astype(np.int64) if p.tr_to_seg.size else np.zeros(0, np.int64)
+            free_segs = np.array([k for k, _ in p.free], dtype=np.int64)
+            free_first = np.array([c for _, c in p.free], dtype=np.int64)
+            free_trans = np.zeros(n, dtype=np.bool_)
+            for c in free_first:
+                free_trans[c:c + 3] = True
+            is_free = np.zeros(S, dtype=np.bool_)
+            is_free[free_segs] = True
+            ident = np.array([bool(np.array_equal(F, np.eye(3))) for F in body.frame_R], dtype=np.bool_)
+            c64 = lambda a, dt=np.float64: np.array(a, dtype=dt, order="C")  # noqa: E731 (writable copies)
+            out = (c64(p.segs, np.int64), nslot, slot, c64(p.axis).reshape(-1, 3), c64(p.K).reshape(-1, 3, 3),
+                   c64(p.K2).reshape(-1, 3, 3), c64(p.coord, np.int64), tail_of, c64(p.tail).reshape(-1, 3, 3),
+                   c64(p.ex_segs, np.int64), c64(p.ex_index, np.int64).reshape(-1, 3), c64(p.ex_coord, np.int64),
+                   c64(p.ex_joint, np.int64), c64(p.ex_comp, np.int64), c64(_HORNER_TABLE[:3]),
+                   float(_SERIES_ANGLE**2),
+                   c64(p.tr_segs, np.int64), c64(p.tr_const).reshape(-1, 3), tr_row, c64(p.tr_coord, np.int64),
+                   c64(p.tr_axis).reshape(-1, 3), free_segs, free_first, free_trans, is_free,
+                   c64(body.parent_index, np.int64), c64(body.frame_R), ident, c64(body.coord_segment, np.int64),
+                   c64(body.chain_coords, np.bool_), c64(body.chain_segments, np.bool_))
+        object.__setattr__(body, "_compiled_arrays", out)
+    return out or None
+
+
+def marker_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
+    """What :func:`marker_plan` needs of a frame of the sensors ``sensors`` (indices into ``layout.sensors``)
+    that does not depend on the readings, or None where the frame takes the array path (a sensor that is not a
+    marker or a goniometer, a joint not planned, no numba)."""
+    if not ENABLED or not sensors or any(type(layout.sensors[i]) not in (Marker, Goniometer) for i in sensors):
+        return None
+    arrays = body_arrays(layout.body)
+    if arrays is None or not _get_kernel():
+        return None
+    S = layout.body.nsegments
+    params = layout.params
+    off_cols = np.full(3 * S, -1, dtype=np.int64)
+    off_cols[np.asarray(params.offset_flat, dtype=np.int64)] = np.arange(len(params.offset_flat))
+    own_of = {i: (own, pidx) for i, own, pidx in params.sensor_slices}
+    parts = {Marker: ([], [], [], [], [], []), Goniometer: ([], [], [], [], [], [])}
+    start = 0
+    for i in sensors:
+        s = layout.sensors[i]
+        seg_or_coord, rows, prior, flat, pidx, cols = parts[type(s)]
+        width = 3 if type(s) is Marker else 2
+        b = len(rows)
+        seg_or_coord.append(s.segment if type(s) is Marker else s.coord)
+        rows.append(start)
+        prior.append(s.mean[:width])
+        c = [-1] * width
+        for o, pc in zip(*own_of.get(i, ((), ()))):
+            c[o] = pc
+            flat.append(width * b + o)
+            pidx.append(pc)
+        cols.append(c)
+        start += s.tangent_dim
+    ints = lambda a, w=None: np.array(a, dtype=np.int64).reshape(-1, w) if w else np.array(a, dtype=np.int64)  # noqa: E731
+    (ms, mr, mp, mf, mpi, mc), (gc, gr, gp, gf, gpi, gcols) = parts[Marker], parts[Goniometer]
+    return (arrays, ints(ms), ints(mr), np.array(mp, dtype=np.float64).reshape(-1, 3), ints(mf), ints(mpi),
+            off_cols, ints(mc, 3), ints(gr), ints(gc), np.array(gp, dtype=np.float64).reshape(-1, 2), ints(gf),
+            ints(gpi), ints(gcols, 2))
+
+
+def marker_plan(statics: tuple, layout, present: list[tuple[int, np.ndarray]], noise: np.ndarray) -> MarkerPlan:
+    """The compiled evaluation's plan of a frame: its :func:`marker_statics`, readings and noise."""
+    z = [v for i, v in present if type(layout.sensors[i]) is Marker]
+    gz = [v[0] for i, v in present if type(layout.sensors[i]) is Goniometer]
+    # (every array the kernel takes is a writable copy: numba types a read-only array apart, and would compile
+    # the kernel again for it)
+    return MarkerPlan(*statics, np.array(z, dtype=np.float64).reshape(-1, 3), np.array(gz, dtype=np.float64),
+                      np.array(noise, dtype=np.float64))
+
+
+def evaluate(plan: MarkerPlan, layout, X: np.ndarray, with_params: bool
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(r, H, H_α)`` of the frame at the state ``X``, whitened by the readings' noise, as
+    :meth:`.filter._Frame.measure` has them before its decorrelation: the residuals ``z − x`` (``3M``), their
+    Jacobian in state coordinates (``3M x N``: ``∂x/∂θ``, and ``∂x/∂p ∂p/∂β`` with ``with_params``) and
+    ``∂x/∂p ∂p/∂α`` (``3M x g``). None for a non-finite input (the array path handles it)."""
+    L = layout
+    n = L.n
+    q, beta = X[:n], X[3 * n:]
+    pm = L.params.mean
+    p_vec = pm + L.T @ beta if L.nparams else pm
+    offsets = L.body.offsets.reshape(-1).copy()
+    offsets[L.params.offset_flat] = p_vec[: len(L.params.offset_flat)]
+    if not math.isfinite(q.sum() + offsets.sum()):
+        return None
+    mpos, gpar = plan.mpos_prior.copy(), plan.gpar_prior.copy()
+    if plan.pos_p.size:
+        mpos.reshape(-1)[plan.pos_flat] = p_vec[plan.pos_p]
+    if plan.gpar_p.size:
+        gpar.reshape(-1)[plan.gpar_flat] = p_vec[plan.gpar_p]
+    bp = plan_of(L.body)
+    f0, f1, _, _ = _values(bp.slope, bp.intercept, bp.nonlinear, q[bp.coord], q, False)
+    if len(bp.tr_coord):
+        tf0, tf1, _, _ = _values(bp.tr_slope, bp.tr_intercept, bp.tr_nonlinear, q[bp.tr_coord], q, False)
+    else:
+        tf0 = tf1 = np.zeros(0)
+    TT = _param_map(L)
+    return _kernel(np.array(q, dtype=np.float64), offsets.reshape(-1, 3), np.array(f0, dtype=np.float64),
+                   np.array(f1, dtype=np.float64), np.array(tf0, dtype=np.float64), np.array(tf1, dtype=np.float64),
+                   *plan.body, plan.mseg, plan.mrow, mpos, plan.z, plan.off_cols, plan.own_cols, plan.grow,
+                   plan.gcoord, gpar, plan.gz, plan.gown_cols, plan.noise, TT, L.nparams, L.size,
+                   bool(with_params and L.nparams))
+
+
+def prepare(layout) -> None:
+    """Load (or, on a machine's first run, compile) the kernel before a filter's timed loop, if the layout has
+    sensors it evaluates: one evaluation of a frame of all of them at the parameters' prior."""
+    ids = tuple(i for i, s in enumerate(layout.sensors) if type(s) in (Marker, Goniometer))
+    statics = marker_statics(layout, ids) if ids else None
+    if statics is not None:
+        present = [(i, np.zeros(layout.sensors[i].dim)) for i in ids]
+        noise = np.concatenate([layout.sensors[i].noise for i in ids])
+        X = np.zeros(layout.size)
+        evaluate(marker_plan(statics, layout, present, noise), layout, X, True)
+
+
+def _param_map(layout) -> np.ndarray:
+    """``[T | T_α]`` (``m_p x (r + g)``, C order; cached on the layout): ``∂p/∂β`` and ``∂p/∂α``."""
+    out = layout.__dict__.get("_compiled_param_map")
+    if out is None:
+        out = np.ascontiguousarray(np.hstack([layout.T, layout.T_alpha]), dtype=np.float64)
+        layout.__dict__["_compiled_param_map"] = out
+    return out
+
+
+def _evaluate(q, offsets, f0, f1, tf0, tf1,
+              segs, nslot, slot, axis, K, K2, coord, tail_of, tail,
+              ex_segs, ex_index, ex_coord, ex_joint, ex_comp, horner, series_s,
+              tr_segs, tr_const, tr_row, tr_coord, tr_axis, free_segs, free_first, free_trans, is_free,
+              parents, frame_R, ident, coord_segment, chain_coords, chain_segments,
+              mseg, mrow, mpos, z, off_cols, own_cols, grow, gcoord, gpar, gz, gown_cols, noise,
+              TT, nbeta, N, with_params):
+    """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
+    :mod:`..model.jointplan`, :func:`..model.kinematics._assemble` and :meth:`..sensors.marker.Marker.evaluate_many`."""
+    n = q.shape[0]
+    S = parents.shape[0]
+    M = mseg.shape[0]
+    J = np.zeros((S, 3, 3))  # each joint's rotation in its joint frame
+    for k in range(S):
+        for a in range(3):
+            J[k, a, a] = 1.0
+    t = np.zeros((S, 3))  # each joint's translation (custom: joint frame; free: parent frame)
+    Srows = np.zeros((n, 3))  # per coordinate, its joint-frame rotation axis
+    Trows = np.zeros((n, 3))  # ... and translation axis
+    E = np.empty((3, 3))
+    Jc = np.empty((3, 3))
+    row = np.empty(3)
+    # the rotation slots of each planned joint: J = E_0 E_1 ... (then its fixed tail), s_i = J_{<i} a_i
+    for j in range(segs.shape[0]):
+        for a in range(3):
+            for b in range(3):
+                Jc[a, b] = 1.0 if a == b else 0.0
+        for i in range(nslot[j]):
+            g = slot[j, i]
+            sn = math.sin(f0[g])
+            half = math.sin(0.5 * f0[g])
+            v = 2.0 * half * half
+            for a in range(3):
+                for b in range(3):
+                    E[a, b] = (1.0 if a == b else 0.0) + sn * K[g, a, b] + v * K2[g, a, b]
+            c = coord[g]
+            if i == 0:
+                for a in range(3):
+                    Srows[c, a] += f1[g] * axis[g, a]
+            else:
+                for a in range(3):
+                    Srows[c, a] += f1[g] * (Jc[a, 0] * axis[g, 0] + Jc[a, 1] * axis[g, 1] + Jc[a, 2] * axis[g, 2])
+            if i == 0:
+                for a in range(3):
+                    for b in range(3):
+                        Jc[a, b] = E[a, b]
+            else:
+                for a in range(3):
+                    for b in range(3):
+                        row[b] = Jc[a, 0] * E[0, b] + Jc[a, 1] * E[1, b] + Jc[a, 2] * E[2, b]
+                    for b in range(3):
+                        Jc[a, b] = row[b]
+        ti = tail_of[j]
+        if ti >= 0:
+            for a in range(3):
+                for b in range(3):
+                    row[b] = Jc[a, 0] * tail[ti, 0, b] + Jc[a, 1] * tail[ti, 1, b] + Jc[a, 2] * tail[ti, 2, b]
+                for b in range(3):
+                    Jc[a, b] = row[b]
+        k = segs[j]
+        for a in range(3):
+            for b in range(3):
+                J[k, a, b] = Jc[a, b]
+    # the exponential-map joints: J = exp(r) = I + A [r]x + B [r]x², S = Jl(r) = I + B [r]x + C [r]x²
+    Kr = np.empty((3, 3))
+    Q = np.empty((3, 3))
+    r = np.empty(3)
+    for e in range(ex_segs.shape[0]):
+        for a in range(3):
+            ci = ex_index[e, a]
+            r[a] = q[ci] if ci < n else 0.0
+        ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        if ss < series_s:
+            A = 0.0
+            B = 0.0
+            C = 0.0
+            for col in range(horner.shape[1]):
+                A = A * ss + horner[0, col]
+                B = B * ss + horner[1, col]
+                C = C * ss + horner[2, col]
+        else:
+            th = math.sqrt(ss)
+            st, ct = math.sin(th), math.cos(th)
+            A = st / th
+            B = (1 - ct) / th**2
+            C = (th - st) / th**3
+        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
+        Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
+        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
+        for a in range(3):
+            for b in range(3):
+                Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+        k = ex_segs[e]
+        for a in range(3):
+            for b in range(3):
+                J[k, a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+        for d in range(ex_coord.shape[0]):
+            if ex_joint[d] == e:
+                cm = ex_comp[d]
+                for a in range(3):
+                    Srows[ex_coord[d], a] = (1.0 if a == cm else 0.0) + B * Kr[a, cm] + C * Q[a, cm]
+    # translations: custom t = const + Σ f_i(θ) b_i (joint frame), free t = (tx, ty, tz) (parent frame)
+    for i in range(tr_segs.shape[0]):
+        for a in range(3):
+            t[tr_segs[i], a] = tr_const[i, a]
+    for d in range(tr_coord.shape[0]):
+        k = tr_segs[tr_row[d]]
+        for a in range(3):
+            t[k, a] += tf0[d] * tr_axis[d, a]
+            Trows[tr_coord[d], a] += tf1[d] * tr_axis[d, a]
+    for i in range(free_segs.shape[0]):
+        c0 = free_first[i]
+        for a in range(3):
+            t[free_segs[i], a] = q[c0 + a]
+            Trows[c0 + a, a] = 1.0
+    # the tree: R_k = R_l F_k J_k, R_P = R_l F_k, p_k = p_l + R_l o_k + R_T t_k (R_T: R_l for a free joint)
+    R = np.empty((S, 3, 3))
+    RP = np.empty((S, 3, 3))
+    RL = np.empty((S, 3, 3))
+    p = np.empty((S, 3))
+    for k in range(S):
+        l = parents[k]
+        for a in range(3):
+            for b in range(3):
+                RL[k, a, b] = (1.0 if a == b else 0.0) if l < 0 else R[l, a, b]
+        if ident[k]:
+            for a in range(3):
+                for b in range(3):
+                    RP[k, a, b] = RL[k, a, b]
+        else:
+            for a in range(3):
+                for b in range(3):
+                    RP[k, a, b] = RL[k, a, 0] * frame_R[k, 0, b] + RL[k, a, 1] * frame_R[k, 1, b] + RL[k, a, 2] * frame_R[k, 2, b]
+        for a in range(3):
+            for b in range(3):
+                R[k, a, b] = RP[k, a, 0] * J[k, 0, b] + RP[k, a, 1] * J[k, 1, b] + RP[k, a, 2] * J[k, 2, b]
+        for a in range(3):
+            d_a = RL[k, a, 0] * offsets[k, 0] + RL[k, a, 1] * offsets[k, 1] + RL[k, a, 2] * offsets[k, 2]
+            if is_free[k]:
+                d_a += RL[k, a, 0] * t[k, 0] + RL[k, a, 1] * t[k, 1] + RL[k, a, 2] * t[k, 2]
+            else:
+                d_a += RP[k, a, 0] * t[k, 0] + RP[k, a, 1] * t[k, 1] + RP[k, a, 2] * t[k, 2]
+            p[k, a] = d_a if l < 0 else p[l, a] + d_a
+    # the columns: h_c = F_c S_c, u_c = F_c T_c, F_c the joint frame (the parent's for a free translation)
+    h = np.empty((n, 3))
+    u = np.empty((n, 3))
+    for c in range(n):
+        k = coord_segment[c]
+        for a in range(3):
+            if free_trans[c]:
+                h[c, a] = RL[k, a, 0] * Srows[c, 0] + RL[k, a, 1] * Srows[c, 1] + RL[k, a, 2] * Srows[c, 2]
+                u[c, a] = RL[k, a, 0] * Trows[c, 0] + RL[k, a, 1] * Trows[c, 1] + RL[k, a, 2] * Trows[c, 2]
+            else:
+                h[c, a] = RP[k, a, 0] * Srows[c, 0] + RP[k, a, 1] * Srows[c, 1] + RP[k, a, 2] * Srows[c, 2]
+                u[c, a] = RP[k, a, 0] * Trows[c, 0] + RP[k, a, 1] * Trows[c, 1] + RP[k, a, 2] * Trows[c, 2]
+    # the markers: x = p_k + R_k s, r = (z − x) / σ; ∂x/∂θ_c = h_c × (x − p_c) + u_c on the chain of k;
+    # ∂x/∂o_m = R_parent(m) on the chain; ∂x/∂s = R_k
+    m_rows = noise.shape[0]
+    res = np.empty(m_rows)
+    H = np.zeros((m_rows, N))
+    Ha = np.zeros((m_rows, TT.shape[1] - nbeta))
+    x = np.empty(3)
+    rel = np.empty(3)
+    for i in range(M):
+        k = mseg[i]
+        for a in range(3):
+            x[a] = p[k, a] + (R[k, a, 0] * mpos[i, 0] + R[k, a, 1] * mpos[i, 1] + R[k, a, 2] * mpos[i, 2])
+        for a in range(3):
+            res[mrow[i] + a] = (z[i, a] - x[a]) / noise[mrow[i] + a]
+        for c in range(n):
+            if not chain_coords[k, c]:
+                continue
+            kc = coord_segment[c]
+            for a in range(3):
+                rel[a] = x[a] - p[kc, a]
+            i0 = mrow[i]
+            H[i0, c] = (h[c, 1] * rel[2] - h[c, 2] * rel[1] + u[c, 0]) * (1.0 / noise[i0])
+            H[i0 + 1, c] = (h[c, 2] * rel[0] - h[c, 0] * rel[2] + u[c, 1]) * (1.0 / noise[i0 + 1])
+            H[i0 + 2, c] = (h[c, 0] * rel[1] - h[c, 1] * rel[0] + u[c, 2]) * (1.0 / noise[i0 + 2])
+        if not with_params:
+            continue
+        # ∂x/∂p has a few nonzero columns per marker: ∂x/∂β = ∂x/∂p T and ∂x/∂α = ∂x/∂p T_α row by row
+        for m in range(S):
+            if not chain_segments[k, m]:
+                continue
+            l = parents[m]
+            for b in range(3):
+                col = off_cols[3 * m + b]
+                if col < 0:
+                    continue
+                for a in range(3):
+                    v = ((1.0 if a == b else 0.0) if l < 0 else R[l, a, b]) * (1.0 / noise[mrow[i] + a])
+                    if v != 0.0:
+                        _add_row(H, Ha, mrow[i] + a, v, TT, col, nbeta, 3 * n)
+        for o in range(3):
+            col = own_cols[i, o]
+            if col < 0:
+                continue
+            for a in range(3):
+                v = R[k, a, o] * (1.0 / noise[mrow[i] + a])
+                if v != 0.0:
+                    _add_row(H, Ha, mrow[i] + a, v, TT, col, nbeta, 3 * n)
+    # the goniometers: reading gain θ_c + bias; ∂/∂θ_c = gain, ∂/∂gain = θ_c, ∂/∂bias = 1
+    for i in range(grow.shape[0]):
+        j = grow[i]
+        c = gcoord[i]
+        res[j] = (gz[i] - (gpar[i, 0] * q[c] + gpar[i, 1])) / noise[j]
+        H[j, c] = gpar[i, 0] * (1.0 / noise[j])
+        if not with_params:
+            continue
+        for o in range(2):
+            col = gown_cols[i, o]
+            if col >= 0:
+                v = (q[c] if o == 0 else 1.0) * (1.0 / noise[j])
+                if v != 0.0:
+                    _add_row(H, Ha, j, v, TT, col, nbeta, 3 * n)
+    return res, H, Ha
+
+
+def _add_row(H, Ha, row, v, TT, col, r, c0):
+    """``H[row, c0:c0 + r] += v TT[col, :r]``, ``Ha[row] += v TT[col, r:]``."""
+    for j in range(r):
+        H[row, c0 + j] += v * TT[col, j]
+    for j in range(TT.shape[1] - r):
+        Ha[row, j] += v * TT[col, r + j]

@@ -1,0 +1,177 @@
+"""The compiled evaluation of marker and goniometer frames (kinefuse.estimation.compiled): the forward kinematics of
+the joint plan, the readings' residuals and their whitened Jacobian in state coordinates in one numba function.
+
+Checked: on OpenSim's gait2354, Rajagopal and arm26 bodies, on the built-in fullbody and on the custom body of
+tests/test_fast_custom_joint.py with every planned joint kind (free, ball, axis2, Euler, hinge, fixed; custom
+joints with constant turns before and between driven axes, constant shifts, spline, polynomial, multiplier,
+composite and piecewise-linear functions, a translation-only joint), with markers on every segment and goniometers (rows interleaved), the parameters
+estimated (joint offsets, placements, gains and biases) or not, a frame's residuals, Jacobian and held
+combinations' Jacobian equal the array path's (``forward`` and ``stack``) to rounding at random states; the
+Jacobian equals central differences of the residuals; a frame with another kind of sensor, a body with a joint
+the plan does not take and a non-finite state take the array path; the filter's estimates are the same both ways.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kinefuse.estimation import compiled
+from kinefuse.estimation.filter import _Frame, build_layout, initial_state
+from kinefuse.estimation.options import EstimationOptions
+from kinefuse.model.body import Body
+from kinefuse.model.spec import load_spec, parse_spec
+from kinefuse.sensors.goniometer import Goniometer
+from kinefuse.sensors.marker import Marker
+
+from test_fast_custom_joint import SPEC, _osim_body
+
+def _body(name: str) -> Body:
+    if name in ("gait2354", "rajagopal", "arm26"):
+        return _osim_body(name)
+    if name == "mixed":  # (its spec's axes are made unit vectors: every joint is planned)
+        return parse_spec(SPEC).body
+    return load_spec(name).body
+
+
+def _sensors(body: Body, rng) -> tuple:
+    """Two markers per segment (placements estimated, std 1 cm) and a goniometer after every third marker (gain
+    and bias estimated), so that marker and goniometer rows interleave."""
+    out = []
+    for k in range(body.nsegments):
+        for j in range(2):
+            out.append(Marker(name=f"M{k}_{j}", segment=k, mean=rng.normal(size=3) * 0.08,
+                              std=np.full(3, 0.01), noise=np.full(3, 0.004 + 0.002 * j)))
+            if len(out) % 4 == 3:
+                c = int(rng.integers(body.ncoords))
+                out.append(Goniometer(name=f"G{len(out)}", segment=-1, mean=np.array([1.0, 0.0]),
+                                      std=np.array([0.05, 0.02]), noise=np.array([0.01]), extra={"coord": c}))
+    return tuple(out)
+
+
+def _with_offset_stds(body: Body) -> Body:
+    """The body with every joint offset estimated (prior std 2 cm) where it was not."""
+    segs = tuple(replace(s, offset_std=np.where(np.asarray(s.offset_std) > 0, s.offset_std, 0.02))
+                 for s in body.segments)
+    return Body(body.name, segs, body.gravity)
+
+
+def _case(name: str, calibration: str, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    body = _with_offset_stds(_body(name))
+    sensors = _sensors(body, rng)
+    options = EstimationOptions(calibration=calibration)
+    layout = build_layout(body, sensors, options, None)
+    X0, P0 = initial_state(layout, options)
+    X = X0 + rng.normal(size=X0.shape) * np.sqrt(np.diag(P0)) * 0.7
+    # readings near the prediction: every sensor, then a frame without some of them
+    present = [(i, rng.normal(size=s.dim) * 0.05 + (np.array([1.0]) if s.kind == "goniometer" else 0.0))
+               for i, s in enumerate(sensors)]
+    return layout, X, present, rng
+
+
+def _frames(layout, present, use_params):
+    fast = _Frame(layout, present, use_params)
+    ref = _Frame(layout, present, use_params)
+    ref.compiled = None
+    return fast, ref
+
+
+@pytest.mark.parametrize("name", ["gait2354", "rajagopal", "arm26", "fullbody", "mixed"])
+@pytest.mark.parametrize("calibration", ["all", "off"])
+def test_a_compiled_frame_equals_the_array_path(name, calibration):
+    layout, X, present, rng = _case(name, calibration)
+    subset = [present[i] for i in sorted(rng.choice(len(present), size=len(present) * 2 // 3, replace=False))]
+    for readings in (present, subset):
+        for use_params in (True, False):
+            fast, ref = _frames(layout, readings, use_params)
+            assert fast.compiled is not None  # every joint planned, every sensor a marker or a goniometer
+            for scale in (1.0, 3.0):  # the state drawn from the prior, and far from it (large angles)
+                Xs = X.copy()
+                Xs[: layout.n] *= scale
+                r, H = fast.measure(Xs)
+                r0, H0 = ref.measure(Xs)
+                tol = 1e-12 * max(1.0, float(np.max(np.abs(H0))))
+                np.testing.assert_allclose(r, r0, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(r0)))))
+                np.testing.assert_allclose(H, H0, rtol=0, atol=tol)
+                np.testing.assert_allclose(fast.alpha_jacobian(Xs), ref.alpha_jacobian(Xs), rtol=0, atol=tol)
+                if use_params and layout.nparams:
+                    assert np.max(np.abs(H0[:, layout.beta])) > 0  # the parameters' columns are checked too
+
+
+@pytest.mark.parametrize("name", ["fullbody", "mixed"])
+def test_the_compiled_jacobian_is_the_derivative_of_the_residuals(name):
+    """``r = (z − x(X)) / σ``, so ``∂r/∂X = −H``: central differences over the coordinates and the parameters."""
+    layout, X, present, _ = _case(name, "all", seed=3)
+    frame = _Frame(layout, present, True)
+    assert frame.compiled is not None
+    _, H = frame.measure(X)
+    cols = list(range(layout.n)) + list(range(3 * layout.n, layout.size))
+    fd = np.empty((frame.m, len(cols)))
+    for j, c in enumerate(cols):
+        e = np.zeros(layout.size)
+        e[c] = 1e-6
+        fd[:, j] = -(frame.measure(X + e)[0] - frame.measure(X - e)[0]) / 2e-6
+    np.testing.assert_allclose(H[:, cols], fd, rtol=0, atol=2e-6 * max(1.0, float(np.max(np.abs(fd)))))
+    assert not np.any(H[:, layout.n : 3 * layout.n])  # markers and goniometers read no rate
+
+
+def test_frames_the_kernel_does_not_take_use_the_array_path():
+    from kinefuse.model.body import Segment
+    from kinefuse.model.joints import Joint
+    from kinefuse.sensors import load_model
+
+    # pose sensors (arm7)
+    arm = load_model("arm7")
+    layout = build_layout(arm.body, arm.sensors, EstimationOptions(), None)
+    present = [(i, np.r_[np.zeros(3), 1.0, np.zeros(3)][: s.dim]) for i, s in enumerate(arm.sensors)]
+    assert {s.kind for s in arm.sensors} == {"pose"} and _Frame(layout, present, True).compiled is None
+    # a joint the plan leaves to Joint.jet (an axis that is not a unit vector), with markers
+    seg = Segment("a", -1, Joint("hinge", ("angle",), axis=(0.0, 0.0, 2.0)), np.zeros(3), np.zeros(3), np.zeros(3),
+                  np.zeros(1), np.ones(1))
+    body = Body("b", (seg,))
+    sensors = _sensors(body, np.random.default_rng(1))
+    layout = build_layout(body, sensors, EstimationOptions(), None)
+    frame = _Frame(layout, [(i, np.zeros(s.dim)) for i, s in enumerate(sensors)], True)
+    assert {s.kind for s in sensors} == {"marker"} and frame.compiled is None
+
+
+def test_a_non_finite_state_takes_the_array_path():
+    layout, X, present, _ = _case("fullbody", "all")
+    fast, ref = _frames(layout, present, True)
+    X = X.copy()
+    X[layout.n - 1] = np.nan  # a coordinate of the last segment (the NaN reaches only what it moves)
+    assert compiled.evaluate(fast.compiled, layout, X, True) is None
+    r, H = fast.measure(X)
+    r0, H0 = ref.measure(X)
+    np.testing.assert_array_equal(r, r0)
+    np.testing.assert_array_equal(H, H0)
+    assert np.isnan(r).any() and np.isfinite(r).any()
+
+
+def test_the_filter_gives_the_same_estimates_both_ways(monkeypatch):
+    """Simulated fullbody (1 s at 60 Hz, calibration drawn from its priors): the filter with the compiled frames and
+    with the array path; the estimates agree to 1e-8 of their stds (rounding, carried through the LM iterations),
+    the iterations are the same."""
+    from kinefuse.api import estimate
+    from kinefuse.sensors import load_model
+    from kinefuse.sim.simulate import SimOptions, simulate
+
+    model = load_model("fullbody")
+    sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=2))
+    fast = estimate(model, sim.recording).output
+    monkeypatch.setattr(compiled, "ENABLED", False)
+    ref = estimate(model, sim.recording).output
+    assert np.max(np.abs(fast.mean - ref.mean) / ref.std) < 1e-8
+    np.testing.assert_allclose(fast.std, ref.std, rtol=1e-8)
+    np.testing.assert_array_equal(fast.iterations, ref.iterations)
+
+
+def test_the_kernel_is_used_on_marker_frames():
+    """The plan is built for a marker frame, so the speed the benchmarks report is the compiled path's."""
+    layout, _, present, _ = _case("gait2354", "all")
+    assert _Frame(layout, present, True).compiled is not None
+    assert Path(compiled.__file__).name == "compiled.py"
