@@ -49,8 +49,6 @@ def _get_kernel():
         except ImportError:  # pragma: no cover - numba is a dependency; kept for a broken install
             _kernel = False
         else:
-            global _add_row  # (compiled first: the kernel calls it, and numba resolves it when compiling the kernel)
-            _add_row = numba.njit(cache=True, nogil=True)(_add_row)
             _kernel = numba.njit(cache=True, nogil=True)(_evaluate)
     return _kernel
 
@@ -333,10 +331,10 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             t[k, a] += tf0[d] * tr_axis[d, a]
             Trows[tr_coord[d], a] += tf1[d] * tr_axis[d, a]
     for i in range(free_segs.shape[0]):
-        c0 = free_first[i]
+        cf = free_first[i]
         for a in range(3):
-            t[free_segs[i], a] = q[c0 + a]
-            Trows[c0 + a, a] = 1.0
+            t[free_segs[i], a] = q[cf + a]
+            Trows[cf + a, a] = 1.0
     # the tree: R_k = R_l F_k J_k, R_P = R_l F_k, p_k = p_l + R_l o_k + R_T t_k (R_T: R_l for a free joint)
     R = np.empty((S, 3, 3))
     RP = np.empty((S, 3, 3))
@@ -385,6 +383,11 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
     Ha = np.zeros((m_rows, TT.shape[1] - nbeta))
     x = np.empty(3)
     rel = np.empty(3)
+    width = TT.shape[1]
+    c0 = 3 * n
+    acc0, acc1, acc2 = np.empty(width), np.empty(width), np.empty(width)
+    ecol = np.empty(3 * S + 3, dtype=np.int64)
+    evals = np.empty((3, 3 * S + 3))
     for i in range(M):
         k = mseg[i]
         for a in range(3):
@@ -403,7 +406,10 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             H[i0 + 2, c] = (h[c, 0] * rel[1] - h[c, 1] * rel[0] + u[c, 2]) * (1.0 / noise[i0 + 2])
         if not with_params:
             continue
-        # ∂x/∂p has a few nonzero columns per marker: ∂x/∂β = ∂x/∂p T and ∂x/∂α = ∂x/∂p T_α row by row
+        # ∂x/∂p has a few nonzero columns per marker (the offsets of its chain, its placement): ∂x/∂β = ∂x/∂p T
+        # and ∂x/∂α = ∂x/∂p T_α are sums over those rows of [T | T_α], into local rows (which the compiler
+        # vectorises; sums into H itself it cannot, not knowing that H and T are apart)
+        ne = 0
         for m in range(S):
             if not chain_segments[k, m]:
                 continue
@@ -412,18 +418,39 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
                 col = off_cols[3 * m + b]
                 if col < 0:
                     continue
+                ecol[ne] = col
                 for a in range(3):
-                    v = ((1.0 if a == b else 0.0) if l < 0 else R[l, a, b]) * (1.0 / noise[mrow[i] + a])
-                    if v != 0.0:
-                        _add_row(H, Ha, mrow[i] + a, v, TT, col, nbeta, 3 * n)
+                    evals[a, ne] = ((1.0 if a == b else 0.0) if l < 0 else R[l, a, b]) * (1.0 / noise[mrow[i] + a])
+                ne += 1
         for o in range(3):
             col = own_cols[i, o]
             if col < 0:
                 continue
+            ecol[ne] = col
             for a in range(3):
-                v = R[k, a, o] * (1.0 / noise[mrow[i] + a])
-                if v != 0.0:
-                    _add_row(H, Ha, mrow[i] + a, v, TT, col, nbeta, 3 * n)
+                evals[a, ne] = R[k, a, o] * (1.0 / noise[mrow[i] + a])
+            ne += 1
+        for j in range(width):
+            acc0[j] = 0.0
+            acc1[j] = 0.0
+            acc2[j] = 0.0
+        for e in range(ne):
+            trow = TT[ecol[e]]
+            v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
+            for j in range(width):
+                t_j = trow[j]
+                acc0[j] += v0 * t_j
+                acc1[j] += v1 * t_j
+                acc2[j] += v2 * t_j
+        i0 = mrow[i]
+        for j in range(nbeta):
+            H[i0, c0 + j] = acc0[j]
+            H[i0 + 1, c0 + j] = acc1[j]
+            H[i0 + 2, c0 + j] = acc2[j]
+        for j in range(nbeta, width):
+            Ha[i0, j - nbeta] = acc0[j]
+            Ha[i0 + 1, j - nbeta] = acc1[j]
+            Ha[i0 + 2, j - nbeta] = acc2[j]
     # the goniometers: reading gain θ_c + bias; ∂/∂θ_c = gain, ∂/∂gain = θ_c, ∂/∂bias = 1
     for i in range(grow.shape[0]):
         j = grow[i]
@@ -432,18 +459,17 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         H[j, c] = gpar[i, 0] * (1.0 / noise[j])
         if not with_params:
             continue
+        for jj in range(width):
+            acc0[jj] = 0.0
         for o in range(2):
             col = gown_cols[i, o]
             if col >= 0:
                 v = (q[c] if o == 0 else 1.0) * (1.0 / noise[j])
-                if v != 0.0:
-                    _add_row(H, Ha, j, v, TT, col, nbeta, 3 * n)
+                trow = TT[col]
+                for jj in range(width):
+                    acc0[jj] += v * trow[jj]
+        for jj in range(nbeta):
+            H[j, c0 + jj] = acc0[jj]
+        for jj in range(nbeta, width):
+            Ha[j, jj - nbeta] = acc0[jj]
     return res, H, Ha
-
-
-def _add_row(H, Ha, row, v, TT, col, r, c0):
-    """``H[row, c0:c0 + r] += v TT[col, :r]``, ``Ha[row] += v TT[col, r:]``."""
-    for j in range(r):
-        H[row, c0 + j] += v * TT[col, j]
-    for j in range(TT.shape[1] - r):
-        Ha[row, j] += v * TT[col, r + j]
