@@ -74,7 +74,8 @@ class EstimationOptions:
     on simulated arm7 (seed 6) the parameters' error/std is 1.3-1.7 at 1-2 s instead of 3.4-3.7 with 10; on
     fullbody 14 of 159 parameters end with error/std > 2 instead of 28 (largest 4.2 instead of 14.9) with 25;
     the hand lever's wrist centre drifts 15 mm in 20 s instead of 40 (error/std 4.2 instead of 17). It costs
-    1.5-1.65 times the filter's time (interleaved runs: arm7 1.50, fullbody 1.64; one linear Kalman pass over
+    1.9 times the filter's time on fullbody (``python bench/speed_relinearise.py``, 2026-12-15, with the compiled
+    marker frames; 1.5-1.65 before them, arm7 1.50; one linear Kalman pass over
     the block, and an N x N factorisation per frame for the RTS means) and keeps 2 L covariances (N x N) in
     memory: 25 MB for fullbody with 25. Blocks with a re-initialisation, a
     Grassia flip or frames before the calibration starts are left as they are. Not the default: it slows the
@@ -91,8 +92,8 @@ class EstimationOptions:
     without the lag (4.2, 2.7, 2.7) and +40 with the filter; the smoother ends +6.8, +2.6 and +4.3. On fullbody
     over 60 s the placements end 4.2 mm from the truth (prior 10.6; without the lag 5.2, the filter 11.5, the
     smoother 4.1), with 10 of 159 parameters beyond 2 stds (largest 3.7; the smoother 10, largest 4.1), and the
-    feet at 2.0-3.3 deg RMSE with error/std 0.7-1.05 (the smoother's 2.3-3.0 deg). It costs 2.4 times the
-    filter's time on fullbody (without the lag 1.7; 10 frames of lag 2.0; ``python bench/speed_relinearise.py``)
+    feet at 2.0-3.3 deg RMSE with error/std 0.7-1.05 (the smoother's 2.3-3.0 deg). It costs 2.5 times the
+    filter's time on fullbody (without the lag 1.9; 10 frames of lag 2.3; ``python bench/speed_relinearise.py``)
     and keeps 2 (B + L) covariances in memory where ``relinearise`` alone keeps 2 B (50 MB for fullbody with
     25 + 25). On arm7 it changes little (``python
     bench/accuracy_relinearise.py``). Measured 2026-12-15; docs/error_bars.md"""
