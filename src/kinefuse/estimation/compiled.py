@@ -150,19 +150,22 @@ def marker_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
         start += s.tangent_dim
     ints = lambda a, w=None: np.array(a, dtype=np.int64).reshape(-1, w) if w else np.array(a, dtype=np.int64)  # noqa: E731
     (ms, mr, mp, mf, mpi, mc), (gc, gr, gp, gf, gpi, gcols) = parts[Marker], parts[Goniometer]
+    at = [[j for j, i in enumerate(sensors) if type(layout.sensors[i]) is cls] for cls in (Marker, Goniometer)]
+    # (every array the kernel takes is writable: numba types a read-only array apart, and would compile the
+    # kernel again for it)
+    noise = np.concatenate([layout.sensors[i].noise for i in sensors]).astype(np.float64)
     return (arrays, ints(ms), ints(mr), np.array(mp, dtype=np.float64).reshape(-1, 3), ints(mf), ints(mpi),
             off_cols, ints(mc, 3), ints(gr), ints(gc), np.array(gp, dtype=np.float64).reshape(-1, 2), ints(gf),
-            ints(gpi), ints(gcols, 2))
+            ints(gpi), ints(gcols, 2), at[0], at[1], noise)
 
 
-def marker_plan(statics: tuple, layout, present: list[tuple[int, np.ndarray]], noise: np.ndarray) -> MarkerPlan:
-    """The compiled evaluation's plan of a frame: its :func:`marker_statics`, readings and noise."""
-    z = [v for i, v in present if type(layout.sensors[i]) is Marker]
-    gz = [v[0] for i, v in present if type(layout.sensors[i]) is Goniometer]
-    # (every array the kernel takes is a writable copy: numba types a read-only array apart, and would compile
-    # the kernel again for it)
-    return MarkerPlan(*statics, np.array(z, dtype=np.float64).reshape(-1, 3), np.array(gz, dtype=np.float64),
-                      np.array(noise, dtype=np.float64))
+def marker_plan(statics: tuple, present: list[tuple[int, np.ndarray]]) -> MarkerPlan:
+    """The compiled evaluation's plan of a frame: its :func:`marker_statics` and readings ``present`` (sensor,
+    reading), in the order of the sensors the statics were made for."""
+    *fields, m_at, g_at, noise = statics
+    z = np.array([present[j][1] for j in m_at], dtype=np.float64).reshape(-1, 3)
+    gz = np.array([present[j][1][0] for j in g_at], dtype=np.float64)
+    return MarkerPlan(*fields, z, gz, noise)
 
 
 def evaluate(plan: MarkerPlan, layout, X: np.ndarray, with_params: bool
@@ -206,9 +209,7 @@ def prepare(layout) -> None:
     statics = marker_statics(layout, ids) if ids else None
     if statics is not None:
         present = [(i, np.zeros(layout.sensors[i].dim)) for i in ids]
-        noise = np.concatenate([layout.sensors[i].noise for i in ids])
-        X = np.zeros(layout.size)
-        evaluate(marker_plan(statics, layout, present, noise), layout, X, True)
+        evaluate(marker_plan(statics, present), layout, np.zeros(layout.size), True)
 
 
 def _param_map(layout) -> np.ndarray:
