@@ -7,8 +7,9 @@ CASE is ``gait2354-off`` or ``gait2354-all`` (the shared walking trial with the 
 Hz, ``--seconds`` long, seed 1). Default: all four. For each it prints the frames/s without the profiler (the
 best of three runs, one BLAS thread), then, under the profiler, per frame:
 
-- the parts of the filter's frame: ``measure`` (every evaluation of the readings and their Jacobian: forward
-  kinematics, the sensors, stacking), within it the forward kinematics and the stacking, the gate (one
+- the parts of the filter's frame: ``measure`` (every evaluation of the readings and their Jacobian), within it
+  the compiled evaluation of frames of markers and goniometers (estimation/compiled.py) and, for other frames,
+  the forward kinematics and the stacking, the gate (one
   ``measure`` at the prediction, ``H P̃``, each reading's test), the update (``map_update``: its evaluations and its
   algebra), the prediction and the reported stds: calls per frame, inclusive ms per frame;
 - the functions with the most time of their own (ms per frame; a function's own time includes the array
@@ -35,8 +36,9 @@ G = DATA / "gait2354_walk"
 #: (label, module file suffix, function name): the parts of a frame, as cProfile names them
 PARTS = (
     ("measure (every evaluation)", "estimation/filter.py", "measure"),
-    ("  forward kinematics", "model/kinematics.py", "forward"),
-    ("  sensors and stacking", "estimation/assemble.py", "stack"),
+    ("  compiled (markers, goniometers)", "estimation/compiled.py", "evaluate"),
+    ("  forward kinematics (other frames)", "model/kinematics.py", "forward"),
+    ("  sensors and stacking (other frames)", "estimation/assemble.py", "stack"),
     ("gate (incl. one measure)", "estimation/filter.py", "_gate"),
     ("update (incl. its measures)", "estimation/update.py", "map_update"),
     ("prediction", "estimation/process.py", "predict"),
@@ -73,13 +75,13 @@ def profile(case: str, seconds: float, top: int) -> None:
     run()
     prof.disable()
     stats = pstats.Stats(prof).stats  # {(file, line, name): (primitive calls, calls, own s, inclusive s, callers)}
-    print(f"  {'part':32s} {'calls/frame':>11s} {'ms/frame':>9s}")
+    print(f"  {'part':38s} {'calls/frame':>11s} {'ms/frame':>9s}")
     for label, suffix, name in PARTS:
         rows = [v for (f, _, n), v in stats.items() if n == name and f.replace(os.sep, "/").endswith(suffix)]
         if rows:
             calls, inclusive = sum(r[1] for r in rows), sum(r[3] for r in rows)
             per = "" if name == "run_filter" else f"{calls / frames:.2f}"
-            print(f"  {label:32s} {per:>11s} {1000 * inclusive / frames:9.3f}")
+            print(f"  {label:38s} {per:>11s} {1000 * inclusive / frames:9.3f}")
     print(f"  the {top} functions with the most time of their own (ms/frame):")
     own = sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]
     for (f, line, name), (_, calls, tt, _, _) in own:
