@@ -1,14 +1,19 @@
-"""The compiled evaluation of marker and goniometer frames (kinefuse.estimation.compiled): the forward kinematics of
-the joint plan, the readings' residuals and their whitened Jacobian in state coordinates in one numba function.
+"""The compiled evaluation of frames of markers, pose sensors and goniometers (kinefuse.estimation.compiled): the
+forward kinematics of the joint plan, the readings' residuals and their whitened Jacobian in state coordinates in
+one numba function.
 
-Checked: on OpenSim's gait2354, Rajagopal and arm26 bodies, on the built-in fullbody and on the custom body of
-tests/test_fast_custom_joint.py with every planned joint kind (free, ball, axis2, Euler, hinge, fixed; custom
-joints with constant turns before and between driven axes, constant shifts, spline, polynomial, multiplier,
-composite and piecewise-linear functions, a translation-only joint), with markers on every segment and goniometers (rows interleaved), the parameters
-estimated (joint offsets, placements, gains and biases) or not, a frame's residuals, Jacobian and held
-combinations' Jacobian equal the array path's (``forward`` and ``stack``) to rounding at random states; the
-Jacobian equals central differences of the residuals; a frame with another kind of sensor, a body with a joint
-the plan does not take and a non-finite state take the array path; the filter's estimates are the same both ways.
+Checked:
+- on OpenSim's gait2354, Rajagopal and arm26 bodies, the built-in fullbody and arm7, and the custom body of
+  tests/test_fast_custom_joint.py with every planned joint kind (free, ball, axis2, Euler, hinge, fixed; custom
+  joints with constant turns before and between driven axes, constant shifts, spline, polynomial, multiplier,
+  composite and piecewise-linear functions, a translation-only joint), with markers on every segment,
+  goniometers and pose sensors (rows interleaved), the parameters estimated (joint offsets, placements, sensor
+  rotations, gains and biases) or not: a frame's residuals, Jacobian and held combinations' Jacobian equal the
+  array path's (``forward`` and ``stack``) to rounding at random states;
+- the Jacobian equals central differences of the residuals;
+- a frame with another kind of sensor (a gyroscope), a body with a joint the plan does not take and a non-finite
+  state take the array path;
+- the filter's estimates are the same both ways (markers, pose sensors).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from kinefuse.model.body import Body
 from kinefuse.model.spec import load_spec, parse_spec
 from kinefuse.sensors.goniometer import Goniometer
 from kinefuse.sensors.marker import Marker
+from kinefuse.sensors.pose import Pose
 
 from test_fast_custom_joint import SPEC, _osim_body
 
@@ -38,8 +44,9 @@ def _body(name: str) -> Body:
 
 
 def _sensors(body: Body, rng) -> tuple:
-    """Two markers per segment (placements estimated, std 1 cm) and a goniometer after every third marker (gain
-    and bias estimated), so that marker and goniometer rows interleave."""
+    """Two markers per segment (placements estimated, std 1 cm), a goniometer after every third marker (gain and
+    bias estimated) and a pose sensor on every other segment (placement and rotation estimated, the rotation's x
+    component known), so that the three kinds' rows interleave."""
     out = []
     for k in range(body.nsegments):
         for j in range(2):
@@ -49,7 +56,20 @@ def _sensors(body: Body, rng) -> tuple:
                 c = int(rng.integers(body.ncoords))
                 out.append(Goniometer(name=f"G{len(out)}", segment=-1, mean=np.array([1.0, 0.0]),
                                       std=np.array([0.05, 0.02]), noise=np.array([0.01]), extra={"coord": c}))
+        if k % 2 == 1:
+            out.append(Pose(name=f"P{k}", segment=k, mean=np.r_[rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.3],
+                            std=np.array([0.01, 0.01, 0.01, 0.0, 0.05, 0.05]),
+                            noise=np.array([0.003, 0.003, 0.003, 0.02, 0.02, 0.02])))
     return tuple(out)
+
+
+def _reading(sensor, rng) -> np.ndarray:
+    if sensor.kind == "goniometer":
+        return rng.normal(size=1) * 0.05 + 1.0
+    if sensor.kind == "pose":  # a position and a unit quaternion within about 60 deg of the identity
+        q = np.r_[1.0, rng.normal(size=3) * 0.3]
+        return np.r_[rng.normal(size=3) * 0.05, q / np.linalg.norm(q)]
+    return rng.normal(size=3) * 0.05
 
 
 def _with_offset_stds(body: Body) -> Body:
@@ -68,8 +88,7 @@ def _case(name: str, calibration: str, seed: int = 0):
     X0, P0 = initial_state(layout, options)
     X = X0 + rng.normal(size=X0.shape) * np.sqrt(np.diag(P0)) * 0.7
     # readings near the prediction: every sensor, then a frame without some of them
-    present = [(i, rng.normal(size=s.dim) * 0.05 + (np.array([1.0]) if s.kind == "goniometer" else 0.0))
-               for i, s in enumerate(sensors)]
+    present = [(i, _reading(s, rng)) for i, s in enumerate(sensors)]
     return layout, X, present, rng
 
 
@@ -80,7 +99,7 @@ def _frames(layout, present, use_params):
     return fast, ref
 
 
-@pytest.mark.parametrize("name", ["gait2354", "rajagopal", "arm26", "fullbody", "mixed"])
+@pytest.mark.parametrize("name", ["gait2354", "rajagopal", "arm26", "fullbody", "arm7", "mixed"])
 @pytest.mark.parametrize("calibration", ["all", "off"])
 def test_a_compiled_frame_equals_the_array_path(name, calibration):
     layout, X, present, rng = _case(name, calibration)
@@ -102,7 +121,7 @@ def test_a_compiled_frame_equals_the_array_path(name, calibration):
                     assert np.max(np.abs(H0[:, layout.beta])) > 0  # the parameters' columns are checked too
 
 
-@pytest.mark.parametrize("name", ["fullbody", "mixed"])
+@pytest.mark.parametrize("name", ["fullbody", "mixed", "arm7"])
 def test_the_compiled_jacobian_is_the_derivative_of_the_residuals(name):
     """``r = (z − x(X)) / σ``, so ``∂r/∂X = −H``: central differences over the coordinates and the parameters."""
     layout, X, present, _ = _case(name, "all", seed=3)
@@ -116,19 +135,24 @@ def test_the_compiled_jacobian_is_the_derivative_of_the_residuals(name):
         e[c] = 1e-6
         fd[:, j] = -(frame.measure(X + e)[0] - frame.measure(X - e)[0]) / 2e-6
     np.testing.assert_allclose(H[:, cols], fd, rtol=0, atol=2e-6 * max(1.0, float(np.max(np.abs(fd)))))
-    assert not np.any(H[:, layout.n : 3 * layout.n])  # markers and goniometers read no rate
+    assert not np.any(H[:, layout.n : 3 * layout.n])  # markers, poses and goniometers read no rate
 
 
 def test_frames_the_kernel_does_not_take_use_the_array_path():
     from kinefuse.model.body import Segment
     from kinefuse.model.joints import Joint
-    from kinefuse.sensors import load_model
+    from kinefuse.sensors.registry import build_model
 
-    # pose sensors (arm7)
-    arm = load_model("arm7")
-    layout = build_layout(arm.body, arm.sensors, EstimationOptions(), None)
-    present = [(i, np.r_[np.zeros(3), 1.0, np.zeros(3)][: s.dim]) for i, s in enumerate(arm.sensors)]
-    assert {s.kind for s in arm.sensors} == {"pose"} and _Frame(layout, present, True).compiled is None
+    # a gyroscope (a sensor that reads rates) beside a marker
+    spec = {"model": {"name": "gyro"},
+            "segments": [{"name": "a", "parent": "world", "joint": "ball", "offset": [0.0, 0.0, 1.0]}],
+            "sensors": [{"name": "g", "type": "gyro", "segment": "a", "noise": 0.01},
+                        {"name": "m", "type": "marker", "segment": "a", "position": [0.1, 0.0, 0.0], "noise": 0.003}]}
+    imu = build_model(parse_spec(spec))
+    layout = build_layout(imu.body, imu.sensors, EstimationOptions(), None)
+    present = [(i, np.zeros(s.dim)) for i, s in enumerate(imu.sensors)]
+    assert {s.kind for s in imu.sensors} == {"gyro", "marker"} and _Frame(layout, present, True).compiled is None
+    assert _Frame(layout, present[1:], True).compiled is not None  # the marker alone is taken
     # a joint the plan leaves to Joint.jet (an axis that is not a unit vector), with markers
     seg = Segment("a", -1, Joint("hinge", ("angle",), axis=(0.0, 0.0, 2.0)), np.zeros(3), np.zeros(3), np.zeros(3),
                   np.zeros(1), np.ones(1))
@@ -152,15 +176,16 @@ def test_a_non_finite_state_takes_the_array_path():
     assert np.isnan(r).any() and np.isfinite(r).any()
 
 
-def test_the_filter_gives_the_same_estimates_both_ways(monkeypatch):
-    """Simulated fullbody (1 s at 60 Hz, calibration drawn from its priors): the filter with the compiled frames and
-    with the array path; the estimates agree to 1e-8 of their stds (rounding, carried through the LM iterations),
-    the iterations are the same."""
+@pytest.mark.parametrize("name", ["fullbody", "arm7"])
+def test_the_filter_gives_the_same_estimates_both_ways(monkeypatch, name):
+    """Simulated fullbody (markers) and arm7 (pose sensors), 1 s at 60 Hz, calibration drawn from its priors: the
+    filter with the compiled frames and with the array path; the estimates agree to 1e-8 of their stds (rounding,
+    carried through the LM iterations), the iterations are the same."""
     from kinefuse.api import estimate
     from kinefuse.sensors import load_model
     from kinefuse.sim.simulate import SimOptions, simulate
 
-    model = load_model("fullbody")
+    model = load_model(name)
     sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=2))
     fast = estimate(model, sim.recording).output
     monkeypatch.setattr(compiled, "ENABLED", False)

@@ -1,24 +1,25 @@
-"""A frame of marker and goniometer readings evaluated by one compiled function (numba): the forward kinematics of
-the body's joint plan, the readings' residuals and their Jacobian in state coordinates, whitened, in one loop nest.
+"""Frames of marker, pose and goniometer readings evaluated by one compiled function (numba): the forward kinematics
+of the body's joint plan, the readings' residuals and their Jacobian in state coordinates, whitened, in one loop
+nest.
 
 What it computes is what :meth:`.filter._Frame.measure` computes through :func:`..model.kinematics.forward`
-(``rates=False``, ``columns=True``), :func:`.assemble.stack` (:meth:`..sensors.marker.Marker.evaluate_many`,
-:meth:`..sensors.goniometer.Goniometer.evaluate_many`) and the products with ``∂p/∂β`` and ``∂p/∂α``, for frames
-whose readings are all markers or goniometers (an OpenSim IK setup's coordinate tasks are goniometers): the
-same formulas, one segment, coordinate and reading at a time, instead of a few hundred small array operations,
-which were most of such a frame's time (``bench/profile_frame.py``). ``∂x/∂p`` has a few nonzero columns per
-marker (the offsets of its chain, its own placement), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T``
-only, not formed as a dense product. The results agree with the array path to rounding (the order of the
-floating-point operations differs): ``tests/test_compiled.py`` compares the two on OpenSim's and the built-in
-bodies.
+(``rates=False``, ``columns=True``), :func:`.assemble.stack` (the sensors' ``evaluate_many``) and the products
+with ``∂p/∂β`` and ``∂p/∂α``, for frames whose readings are all markers, pose sensors or goniometers (an IK
+setup's coordinate tasks are goniometers): the same formulas, one segment, coordinate and reading at a time,
+instead of a few hundred small array operations, which were most of such a frame's time
+(``bench/profile_frame.py``). ``∂x/∂p`` has a few nonzero columns per reading (the offsets of its chain, its own
+placement), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T`` only, not formed as a dense product. The
+results agree with the array path to rounding (the order of the floating-point operations differs):
+``tests/test_compiled.py`` compares the two on OpenSim's and the built-in bodies.
 
 It takes the joints of :mod:`..model.jointplan` (hinges, Euler and custom joints with unit axes, ball, free and
 two-axis joints); the custom joints' functions are evaluated in Python first, as the plan does. A body with a
-joint the plan leaves to :meth:`..model.joints.Joint.jet`, a frame with another kind of sensor, a non-finite
-state, ``KINEFUSE_COMPILED=0`` or a missing numba take the array path. numba is imported when a layout first
-has such a frame (:func:`prepare`, before the filter's timed loop), not with kinefuse; its machine code is
-cached next to this file (``cache=True``): the first run on a machine compiles the kernel (about 4 s), later
-runs load it (about 0.35 s with the import).
+joint the plan leaves to :meth:`..model.joints.Joint.jet`, a frame with another kind of sensor (those that read
+rates: gyroscopes, accelerometers; orientation sensors and magnetometers), a non-finite state,
+``KINEFUSE_COMPILED=0`` or a missing numba take the array path. numba is imported when a layout first has such a
+frame (:func:`prepare`, before the filter's timed loop), not with kinefuse; its machine code is cached next to
+this file (``cache=True``): the first run on a machine compiles the kernel (about 8 s), later runs load it (about
+0.35 s with the import).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from ..model.jointplan import _values, plan_of
 from ..model.rotations import _HORNER_TABLE, _SERIES_ANGLE
 from ..sensors.goniometer import Goniometer
 from ..sensors.marker import Marker
+from ..sensors.pose import Pose
 
 #: False: every frame takes the array path (the reference the tests compare with); the environment variable
 #: ``KINEFUSE_COMPILED=0`` sets it at import
@@ -54,26 +56,46 @@ def _get_kernel():
 
 
 @dataclass(frozen=True, eq=False)
-class MarkerPlan:
-    """What the compiled evaluation needs of a frame: its :func:`marker_statics` and its readings."""
+class _Kind:
+    """The readings of one kind in a frame: points (markers, and the positions of pose sensors), rotations (the
+    orientations of pose sensors) or goniometers. ``W`` parameters each (3, 3, 2)."""
+
+    key: np.ndarray  # (K,) each reading's segment (points, rotations) or coordinate (goniometers)
+    rows: np.ndarray  # (K,) its first row in the frame's residual vector
+    prior: np.ndarray  # (K, W) its parameters at their prior means: position, rotation vector, or gain and bias
+    flat: np.ndarray  # the estimated entries, as indices into prior.reshape(-1) ...
+    pidx: np.ndarray  # ... and into the parameter vector p
+    cols: np.ndarray  # (K, W) each parameter's index in p, -1 where not estimated
+    at: tuple[int, ...]  # (K,) the reading's sensor, as a position in the frame's sensors
+    part: slice  # the part of the sensor's reading it takes
+
+    def values(self, p: np.ndarray) -> np.ndarray:
+        out = self.prior.copy()
+        if self.pidx.size:
+            out.reshape(-1)[self.flat] = p[self.pidx]
+        return out
+
+    def readings(self, present: list[tuple[int, np.ndarray]]) -> np.ndarray:
+        w = self.part.stop - self.part.start
+        return np.array([present[j][1][self.part] for j in self.at], dtype=np.float64).reshape(-1, w)
+
+
+@dataclass(frozen=True, eq=False)
+class FramePlan:
+    """What the compiled evaluation needs of a frame: its :func:`frame_statics` and its readings."""
 
     body: tuple  # the arrays of the body and its joint plan, in the kernel's argument order
-    mseg: np.ndarray  # (M,) each marker's segment
-    mrow: np.ndarray  # (M,) its first row in the frame's residual vector
-    mpos_prior: np.ndarray  # (M, 3) the markers' positions at their prior means
-    pos_flat: np.ndarray  # indices into mpos_prior.reshape(-1) of the estimated components ...
-    pos_p: np.ndarray  # ... and their indices in the parameter vector p
     off_cols: np.ndarray  # (S*3,) index in p of each flattened joint offset, -1 where not estimated
-    own_cols: np.ndarray  # (M, 3) index in p of each marker's position component, -1 where not estimated
-    grow: np.ndarray  # (Gn,) each goniometer's row
-    gcoord: np.ndarray  # (Gn,) its coordinate
-    gpar_prior: np.ndarray  # (Gn, 2) gain and bias at their prior means
-    gpar_flat: np.ndarray  # as pos_flat and pos_p, for gpar_prior
-    gpar_p: np.ndarray
-    gown_cols: np.ndarray  # (Gn, 2) index in p of the gain and bias, -1 where not estimated
-    z: np.ndarray  # (M, 3) the markers' readings
-    gz: np.ndarray  # (Gn,) the goniometers'
+    kinds: tuple[_Kind, _Kind, _Kind]  # points, rotations, goniometers
     noise: np.ndarray  # (m,) the readings' noise stds, in row order
+    z: tuple[np.ndarray, np.ndarray, np.ndarray]  # the readings of each kind: (K, 3), (K, 4), (K, 1)
+
+
+#: the sensor types the kernel takes, and the kinds (with the parameters and the part of the reading) of each
+_TAKES = {Marker: ((0, slice(0, 3), slice(0, 3)),),
+          Pose: ((0, slice(0, 3), slice(0, 3)), (1, slice(3, 6), slice(3, 7))),
+          Goniometer: ((2, slice(0, 2), slice(0, 1)),)}
+_ROW_OFFSET = {0: 0, 1: 3, 2: 0}  # a kind's first row within its sensor's rows (a pose's rotation after its position)
 
 
 def body_arrays(body) -> tuple | None:
@@ -117,11 +139,11 @@ def body_arrays(body) -> tuple | None:
     return out or None
 
 
-def marker_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
-    """What :func:`marker_plan` needs of a frame of the sensors ``sensors`` (indices into ``layout.sensors``)
-    that does not depend on the readings, or None where the frame takes the array path (a sensor that is not a
-    marker or a goniometer, a joint not planned, no numba)."""
-    if not ENABLED or not sensors or any(type(layout.sensors[i]) not in (Marker, Goniometer) for i in sensors):
+def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
+    """What :func:`frame_plan` needs of a frame of the sensors ``sensors`` (indices into ``layout.sensors``) that
+    does not depend on the readings, or None where the frame takes the array path (a sensor that is not a marker,
+    a pose sensor or a goniometer, a joint not planned, no numba)."""
+    if not ENABLED or not sensors or any(type(layout.sensors[i]) not in _TAKES for i in sensors):
         return None
     arrays = body_arrays(layout.body)
     if arrays is None or not _get_kernel():
@@ -130,45 +152,49 @@ def marker_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
     params = layout.params
     off_cols = np.full(3 * S, -1, dtype=np.int64)
     off_cols[np.asarray(params.offset_flat, dtype=np.int64)] = np.arange(len(params.offset_flat))
-    own_of = {i: (own, pidx) for i, own, pidx in params.sensor_slices}
-    parts = {Marker: ([], [], [], [], [], []), Goniometer: ([], [], [], [], [], [])}
+    own_of = {i: dict(zip(own.tolist(), pidx.tolist())) for i, own, pidx in params.sensor_slices}
+    parts: list[dict[str, list]] = [{f: [] for f in ("key", "rows", "prior", "flat", "pidx", "cols", "at")}
+                                    for _ in range(3)]
     start = 0
-    for i in sensors:
+    for j, i in enumerate(sensors):
         s = layout.sensors[i]
-        seg_or_coord, rows, prior, flat, pidx, cols = parts[type(s)]
-        width = 3 if type(s) is Marker else 2
-        b = len(rows)
-        seg_or_coord.append(s.segment if type(s) is Marker else s.coord)
-        rows.append(start)
-        prior.append(s.mean[:width])
-        c = [-1] * width
-        for o, pc in zip(*own_of.get(i, ((), ()))):
-            c[o] = pc
-            flat.append(width * b + o)
-            pidx.append(pc)
-        cols.append(c)
+        for kind, psl, _ in _TAKES[type(s)]:
+            d = parts[kind]
+            b, w = len(d["rows"]), psl.stop - psl.start
+            d["key"].append(s.coord if kind == 2 else s.segment)
+            d["rows"].append(start + _ROW_OFFSET[kind])
+            d["prior"].append(s.mean[psl])
+            c = [-1] * w
+            for o in range(w):
+                pc = own_of.get(i, {}).get(psl.start + o)
+                if pc is not None:
+                    c[o] = pc
+                    d["flat"].append(w * b + o)
+                    d["pidx"].append(pc)
+            d["cols"].append(c)
+            d["at"].append(j)
         start += s.tangent_dim
-    ints = lambda a, w=None: np.array(a, dtype=np.int64).reshape(-1, w) if w else np.array(a, dtype=np.int64)  # noqa: E731
-    (ms, mr, mp, mf, mpi, mc), (gc, gr, gp, gf, gpi, gcols) = parts[Marker], parts[Goniometer]
-    at = [[j for j, i in enumerate(sensors) if type(layout.sensors[i]) is cls] for cls in (Marker, Goniometer)]
+    kinds = []
+    for kind, d in enumerate(parts):
+        w = 2 if kind == 2 else 3
+        part = {0: slice(0, 3), 1: slice(3, 7), 2: slice(0, 1)}[kind]
+        ints = lambda a: np.array(a, dtype=np.int64)  # noqa: E731
+        kinds.append(_Kind(ints(d["key"]), ints(d["rows"]), np.array(d["prior"], dtype=np.float64).reshape(-1, w),
+                           ints(d["flat"]), ints(d["pidx"]), ints(d["cols"]).reshape(-1, w), tuple(d["at"]), part))
     # (every array the kernel takes is writable: numba types a read-only array apart, and would compile the
     # kernel again for it)
     noise = np.concatenate([layout.sensors[i].noise for i in sensors]).astype(np.float64)
-    return (arrays, ints(ms), ints(mr), np.array(mp, dtype=np.float64).reshape(-1, 3), ints(mf), ints(mpi),
-            off_cols, ints(mc, 3), ints(gr), ints(gc), np.array(gp, dtype=np.float64).reshape(-1, 2), ints(gf),
-            ints(gpi), ints(gcols, 2), at[0], at[1], noise)
+    return arrays, off_cols, tuple(kinds), noise
 
 
-def marker_plan(statics: tuple, present: list[tuple[int, np.ndarray]]) -> MarkerPlan:
-    """The compiled evaluation's plan of a frame: its :func:`marker_statics` and readings ``present`` (sensor,
+def frame_plan(statics: tuple, present: list[tuple[int, np.ndarray]]) -> FramePlan:
+    """The compiled evaluation's plan of a frame: its :func:`frame_statics` and readings ``present`` (sensor,
     reading), in the order of the sensors the statics were made for."""
-    *fields, m_at, g_at, noise = statics
-    z = np.array([present[j][1] for j in m_at], dtype=np.float64).reshape(-1, 3)
-    gz = np.array([present[j][1][0] for j in g_at], dtype=np.float64)
-    return MarkerPlan(*fields, z, gz, noise)
+    arrays, off_cols, kinds, noise = statics
+    return FramePlan(arrays, off_cols, kinds, noise, tuple(k.readings(present) for k in kinds))
 
 
-def evaluate(plan: MarkerPlan, layout, X: np.ndarray, with_params: bool
+def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """``(r, H, H_α)`` of the frame at the state ``X``, whitened by the readings' noise, as
     :meth:`.filter._Frame.measure` has them before its decorrelation: the residuals ``z − x`` (``3M``), their
@@ -183,11 +209,7 @@ def evaluate(plan: MarkerPlan, layout, X: np.ndarray, with_params: bool
     offsets[L.params.offset_flat] = p_vec[: len(L.params.offset_flat)]
     if not math.isfinite(q.sum() + offsets.sum()):
         return None
-    mpos, gpar = plan.mpos_prior.copy(), plan.gpar_prior.copy()
-    if plan.pos_p.size:
-        mpos.reshape(-1)[plan.pos_flat] = p_vec[plan.pos_p]
-    if plan.gpar_p.size:
-        gpar.reshape(-1)[plan.gpar_flat] = p_vec[plan.gpar_p]
+    (pts, rts, gns), (pz, rz, gz) = plan.kinds, plan.z
     bp = plan_of(L.body)
     f0, f1, _, _ = _values(bp.slope, bp.intercept, bp.nonlinear, q[bp.coord], q, False)
     if len(bp.tr_coord):
@@ -197,19 +219,21 @@ def evaluate(plan: MarkerPlan, layout, X: np.ndarray, with_params: bool
     TT = _param_map(L)
     return _kernel(np.array(q, dtype=np.float64), offsets.reshape(-1, 3), np.array(f0, dtype=np.float64),
                    np.array(f1, dtype=np.float64), np.array(tf0, dtype=np.float64), np.array(tf1, dtype=np.float64),
-                   *plan.body, plan.mseg, plan.mrow, mpos, plan.z, plan.off_cols, plan.own_cols, plan.grow,
-                   plan.gcoord, gpar, plan.gz, plan.gown_cols, plan.noise, TT, L.nparams, L.size,
-                   bool(with_params and L.nparams))
+                   *plan.body, plan.off_cols,
+                   pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
+                   rts.key, rts.rows, rts.values(p_vec), rts.cols, rz,
+                   gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
+                   plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
 
 
 def prepare(layout) -> None:
     """Load (or, on a machine's first run, compile) the kernel before a filter's timed loop, if the layout has
     sensors it evaluates: one evaluation of a frame of all of them at the parameters' prior."""
-    ids = tuple(i for i, s in enumerate(layout.sensors) if type(s) in (Marker, Goniometer))
-    statics = marker_statics(layout, ids) if ids else None
+    ids = tuple(i for i, s in enumerate(layout.sensors) if type(s) in _TAKES)
+    statics = frame_statics(layout, ids) if ids else None
     if statics is not None:
-        present = [(i, np.zeros(layout.sensors[i].dim)) for i in ids]
-        evaluate(marker_plan(statics, present), layout, np.zeros(layout.size), True)
+        present = [(i, np.r_[np.zeros(3), 1.0, np.zeros(3)][: layout.sensors[i].dim]) for i in ids]
+        evaluate(frame_plan(statics, present), layout, np.zeros(layout.size), True)
 
 
 def _param_map(layout) -> np.ndarray:
@@ -226,10 +250,14 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
               ex_segs, ex_index, ex_coord, ex_joint, ex_comp, horner, series_s,
               tr_segs, tr_const, tr_row, tr_coord, tr_axis, free_segs, free_first, free_trans, is_free,
               parents, frame_R, ident, coord_segment, chain_coords, chain_segments,
-              mseg, mrow, mpos, z, off_cols, own_cols, grow, gcoord, gpar, gz, gown_cols, noise,
-              TT, nbeta, N, with_params):
+              off_cols, mseg, mrow, mpos, own_cols, z, rseg, rrow, rrho, rown, rq,
+              gcoord, grow, gpar, gown_cols, gz, noise, TT, nbeta, N, with_params):
     """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
-    :mod:`..model.jointplan`, :func:`..model.kinematics._assemble` and :meth:`..sensors.marker.Marker.evaluate_many`."""
+    :mod:`..model.jointplan`, :func:`..model.kinematics._assemble`, :meth:`..sensors.marker.Marker.evaluate_many`,
+    :meth:`..sensors.pose.Pose._linearise` and :meth:`..sensors.goniometer.Goniometer.evaluate_many`. Points
+    (``mseg`` ...: markers and the positions of pose sensors), rotations (``rseg`` ...: the orientations of pose
+    sensors) and goniometers (``gcoord`` ...), each with its rows, parameters, their columns in ``p`` and its
+    readings."""
     n = q.shape[0]
     S = parents.shape[0]
     M = mseg.shape[0]
@@ -376,7 +404,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             else:
                 h[c, a] = RP[k, a, 0] * Srows[c, 0] + RP[k, a, 1] * Srows[c, 1] + RP[k, a, 2] * Srows[c, 2]
                 u[c, a] = RP[k, a, 0] * Trows[c, 0] + RP[k, a, 1] * Trows[c, 1] + RP[k, a, 2] * Trows[c, 2]
-    # the markers: x = p_k + R_k s, r = (z − x) / σ; ∂x/∂θ_c = h_c × (x − p_c) + u_c on the chain of k;
+    # the points: x = p_k + R_k s, r = (z − x) / σ; ∂x/∂θ_c = h_c × (x − p_c) + u_c on the chain of k;
     # ∂x/∂o_m = R_parent(m) on the chain; ∂x/∂s = R_k
     m_rows = noise.shape[0]
     res = np.empty(m_rows)
@@ -444,6 +472,145 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
                 acc1[j] += v1 * t_j
                 acc2[j] += v2 * t_j
         i0 = mrow[i]
+        for j in range(nbeta):
+            H[i0, c0 + j] = acc0[j]
+            H[i0 + 1, c0 + j] = acc1[j]
+            H[i0 + 2, c0 + j] = acc2[j]
+        for j in range(nbeta, width):
+            Ha[i0, j - nbeta] = acc0[j]
+            Ha[i0 + 1, j - nbeta] = acc1[j]
+            Ha[i0 + 2, j - nbeta] = acc2[j]
+    # the rotations: R_pred = R_k exp(ρ), r = log(conj(q_pred) ⊗ q_meas) / σ; ∂/∂θ_c = Jl(r)⁻¹ R_predᵀ h_c on the
+    # chain of k; ∂/∂ρ = Jl(r)⁻¹ Jr(ρ)
+    Rp = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    Ji = np.empty((3, 3))
+    Mt = np.empty((3, 3))
+    qp = np.empty(4)
+    for i in range(rseg.shape[0]):
+        k = rseg[i]
+        i0 = rrow[i]
+        for a in range(3):
+            r[a] = rrho[i, a]
+        ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        if ss < series_s:
+            A = 0.0
+            B = 0.0
+            C = 0.0
+            for col in range(horner.shape[1]):
+                A = A * ss + horner[0, col]
+                B = B * ss + horner[1, col]
+                C = C * ss + horner[2, col]
+        else:
+            th = math.sqrt(ss)
+            st, ct = math.sin(th), math.cos(th)
+            A = st / th
+            B = (1 - ct) / th**2
+            C = (th - st) / th**3
+        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
+        Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
+        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
+        for a in range(3):
+            for b in range(3):
+                Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+        for a in range(3):
+            for b in range(3):
+                E[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+                Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]  # Jr(ρ) = Jl(−ρ)
+        for a in range(3):
+            for b in range(3):
+                Rp[a, b] = R[k, a, 0] * E[0, b] + R[k, a, 1] * E[1, b] + R[k, a, 2] * E[2, b]
+        # q_pred (Shepperd's method, w >= 0, normalised)
+        tr = Rp[0, 0] + Rp[1, 1] + Rp[2, 2]
+        best, kk = tr, 0
+        for d in range(3):
+            if Rp[d, d] > best:
+                best, kk = Rp[d, d], d + 1
+        if kk == 0:
+            sq = 2 * math.sqrt(1 + tr)
+            qp[0], qp[1], qp[2], qp[3] = sq / 4, (Rp[2, 1] - Rp[1, 2]) / sq, (Rp[0, 2] - Rp[2, 0]) / sq, (Rp[1, 0] - Rp[0, 1]) / sq
+        else:
+            d0 = kk - 1
+            d1, d2 = (d0 + 1) % 3, (d0 + 2) % 3
+            sq = 2 * math.sqrt(1 + Rp[d0, d0] - Rp[d1, d1] - Rp[d2, d2])
+            qp[0] = (Rp[d2, d1] - Rp[d1, d2]) / sq
+            qp[1 + d0] = sq / 4
+            qp[1 + d1] = (Rp[d1, d0] + Rp[d0, d1]) / sq
+            qp[1 + d2] = (Rp[d2, d0] + Rp[d0, d2]) / sq
+        if qp[0] < 0:
+            for d in range(4):
+                qp[d] = -qp[d]
+        nq = math.sqrt(qp[0] * qp[0] + qp[1] * qp[1] + qp[2] * qp[2] + qp[3] * qp[3])
+        for d in range(4):
+            qp[d] = qp[d] / nq
+        # conj(q_pred) ⊗ q_meas, and its rotation vector
+        aw, ax, ay, az = qp[0], -qp[1], -qp[2], -qp[3]
+        bw, bx, by, bz = rq[i, 0], rq[i, 1], rq[i, 2], rq[i, 3]
+        w = aw * bw - ax * bx - ay * by - az * bz
+        vx = aw * bx + ax * bw + ay * bz - az * by
+        vy = aw * by - ax * bz + ay * bw + az * bx
+        vz = aw * bz + ax * by - ay * bx + az * bw
+        if w < 0:
+            w, vx, vy, vz = -w, -vx, -vy, -vz
+        nv = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if nv > 1e-9:
+            f = 2 * math.atan2(nv, w) / nv
+        else:
+            ww = w if w > 0 else 1.0
+            f = 2 / ww * (1 - nv * nv / (3 * ww * ww))
+        rx, ry, rz = f * vx, f * vy, f * vz
+        res[i0] = rx / noise[i0]
+        res[i0 + 1] = ry / noise[i0 + 1]
+        res[i0 + 2] = rz / noise[i0 + 2]
+        # Jl(r)⁻¹ = I − [r]x / 2 + D [r]x²
+        sr = rx * rx + ry * ry + rz * rz
+        if sr > 0.25:
+            tt = math.sqrt(sr)
+            Dc = 1 / tt**2 - (1 + math.cos(tt)) / (2 * tt * math.sin(tt))
+        else:
+            Dc = 1.0 / 12 + sr / 720 + sr**2 / 30240 + sr**3 / 1209600
+        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -rz, ry
+        Kr[1, 0], Kr[1, 1], Kr[1, 2] = rz, 0.0, -rx
+        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -ry, rx, 0.0
+        for a in range(3):
+            for b in range(3):
+                Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+        for a in range(3):
+            for b in range(3):
+                Ji[a, b] = (1.0 if a == b else 0.0) - 0.5 * Kr[a, b] + Dc * Q[a, b]
+        for a in range(3):  # Jl(r)⁻¹ R_predᵀ
+            for b in range(3):
+                Mt[a, b] = Ji[a, 0] * Rp[b, 0] + Ji[a, 1] * Rp[b, 1] + Ji[a, 2] * Rp[b, 2]
+        for c in range(n):
+            if not chain_coords[k, c]:
+                continue
+            for a in range(3):
+                H[i0 + a, c] = (Mt[a, 0] * h[c, 0] + Mt[a, 1] * h[c, 1] + Mt[a, 2] * h[c, 2]) * (1.0 / noise[i0 + a])
+        if not with_params:
+            continue
+        ne = 0
+        for o in range(3):
+            col = rown[i, o]
+            if col < 0:
+                continue
+            ecol[ne] = col
+            for a in range(3):  # (Jl(r)⁻¹ Jr(ρ))[a, o]
+                evals[a, ne] = (Ji[a, 0] * Jr[0, o] + Ji[a, 1] * Jr[1, o] + Ji[a, 2] * Jr[2, o]) * (1.0 / noise[i0 + a])
+            ne += 1
+        if ne == 0:
+            continue
+        for j in range(width):
+            acc0[j] = 0.0
+            acc1[j] = 0.0
+            acc2[j] = 0.0
+        for e in range(ne):
+            trow = TT[ecol[e]]
+            v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
+            for j in range(width):
+                t_j = trow[j]
+                acc0[j] += v0 * t_j
+                acc1[j] += v1 * t_j
+                acc2[j] += v2 * t_j
         for j in range(nbeta):
             H[i0, c0 + j] = acc0[j]
             H[i0 + 1, c0 + j] = acc1[j]

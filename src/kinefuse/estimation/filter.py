@@ -158,7 +158,7 @@ class _Frame:
         self.layout, self.present, self.use_params, self.whiten = layout, present, use_params, whiten
         st = _frame_statics(layout, tuple(i for i, _ in present))
         self.plan, self.noise, self.rates, self.rows, self.by_dim = st.plan, st.noise, st.rates, st.rows, st.by_dim
-        self.compiled = None if st.compiled is None else compiled.marker_plan(st.compiled, present)
+        self.compiled = None if st.compiled is None else compiled.frame_plan(st.compiled, present)
         self.m = len(st.noise)
         self._alpha: dict[bytes, np.ndarray] = {}
         self._anchor: tuple[float, np.ndarray] | None = None  # (w, w times the parameters' columns at the prediction)
@@ -289,7 +289,7 @@ def _frame_statics(layout: StateLayout, ids: tuple[int, ...]) -> _FrameStatics:
             idx.setflags(write=False)
         out = cache[ids] = _FrameStatics(stack_plan(layout.sensors, layout.params, list(ids)), noise,
                                          any(layout.sensors[i].reads_rates for i in ids), tuple(rows), by_dim,
-                                         compiled.marker_statics(layout, ids))
+                                         compiled.frame_statics(layout, ids))
     return out
 
 
