@@ -1,14 +1,14 @@
-"""The compiled evaluation of frames of markers, pose sensors and goniometers (kinefuse.estimation.compiled): the
-forward kinematics of the joint plan, the readings' residuals and their whitened Jacobian in state coordinates in
-one numba function.
+"""The compiled evaluation of frames of markers, pose sensors, fused IMU orientations and goniometers
+(kinefuse.estimation.compiled): the forward kinematics of the joint plan, the readings' residuals and their
+whitened Jacobian in state coordinates in one numba function.
 
 Checked:
 - on OpenSim's gait2354, Rajagopal and arm26 bodies, the built-in fullbody and arm7, and the custom body of
   tests/test_fast_custom_joint.py with every planned joint kind (free, ball, axis2, Euler, hinge, fixed; custom
   joints with constant turns before and between driven axes, constant shifts, spline, polynomial, multiplier,
   composite and piecewise-linear functions, a translation-only joint), with markers on every segment,
-  goniometers and pose sensors (rows interleaved), the parameters estimated (joint offsets, placements, sensor
-  rotations, gains and biases) or not: a frame's residuals, Jacobian and held combinations' Jacobian equal the
+  goniometers, pose sensors and orientation sensors (rows interleaved), the parameters estimated (joint offsets,
+  placements, sensor rotations, headings, gains and biases) or not: a frame's residuals, Jacobian and held combinations' Jacobian equal the
   array path's (``forward`` and ``stack``) to rounding at random states;
 - the Jacobian equals central differences of the residuals;
 - a frame with another kind of sensor (a gyroscope), a body with a joint the plan does not take and a non-finite
@@ -31,6 +31,7 @@ from kinefuse.model.body import Body
 from kinefuse.model.spec import load_spec, parse_spec
 from kinefuse.sensors.goniometer import Goniometer
 from kinefuse.sensors.marker import Marker
+from kinefuse.sensors.orientation import Orientation
 from kinefuse.sensors.pose import Pose
 
 from test_fast_custom_joint import SPEC, _osim_body
@@ -60,15 +61,18 @@ def _sensors(body: Body, rng) -> tuple:
             out.append(Pose(name=f"P{k}", segment=k, mean=np.r_[rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.3],
                             std=np.array([0.01, 0.01, 0.01, 0.0, 0.05, 0.05]),
                             noise=np.array([0.003, 0.003, 0.003, 0.02, 0.02, 0.02])))
+        if k % 3 == 0:
+            out.append(Orientation(name=f"O{k}", segment=k, mean=np.r_[rng.normal(size=3) * 0.3, 0.4],
+                                   std=np.array([0.05, 0.0, 0.05, 0.1]), noise=np.full(3, 0.015)))
     return tuple(out)
 
 
 def _reading(sensor, rng) -> np.ndarray:
     if sensor.kind == "goniometer":
         return rng.normal(size=1) * 0.05 + 1.0
-    if sensor.kind == "pose":  # a position and a unit quaternion within about 60 deg of the identity
+    if sensor.kind in ("pose", "orientation"):  # (a position and) a unit quaternion within about 60 deg of the identity
         q = np.r_[1.0, rng.normal(size=3) * 0.3]
-        return np.r_[rng.normal(size=3) * 0.05, q / np.linalg.norm(q)]
+        return np.r_[rng.normal(size=3) * 0.05, q / np.linalg.norm(q)] if sensor.kind == "pose" else q / np.linalg.norm(q)
     return rng.normal(size=3) * 0.05
 
 
@@ -160,7 +164,7 @@ def test_frames_the_kernel_does_not_take_use_the_array_path():
     sensors = _sensors(body, np.random.default_rng(1))
     layout = build_layout(body, sensors, EstimationOptions(), None)
     frame = _Frame(layout, [(i, np.zeros(s.dim)) for i, s in enumerate(sensors)], True)
-    assert {s.kind for s in sensors} == {"marker"} and frame.compiled is None
+    assert {s.kind for s in sensors} <= {"marker", "orientation"} and frame.compiled is None
 
 
 def test_a_non_finite_state_takes_the_array_path():
@@ -188,6 +192,31 @@ def test_the_filter_gives_the_same_estimates_both_ways(monkeypatch, name):
     model = load_model(name)
     sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=2))
     fast = estimate(model, sim.recording).output
+    monkeypatch.setattr(compiled, "ENABLED", False)
+    ref = estimate(model, sim.recording).output
+    assert np.max(np.abs(fast.mean - ref.mean) / ref.std) < 1e-8
+    np.testing.assert_allclose(fast.std, ref.std, rtol=1e-8)
+    np.testing.assert_array_equal(fast.iterations, ref.iterations)
+
+
+def test_the_filter_gives_the_same_estimates_both_ways_with_fused_orientations(monkeypatch):
+    """fullbody with a fused IMU orientation on every segment instead of its markers (rotations 0.05 rad and headings
+    0.1 rad from the prior, 1 s at 60 Hz): the same estimates with the compiled frames and the array path."""
+    import tomllib
+    from importlib.resources import files
+
+    from kinefuse.api import estimate
+    from kinefuse.sensors import load_model
+    from kinefuse.sim.simulate import SimOptions, simulate
+
+    spec = tomllib.loads(files("kinefuse.model.builtin").joinpath("fullbody.toml").read_text())
+    spec.pop("estimation", None)
+    spec["sensors"] = [{"name": f"{seg['name']}_ori", "type": "orientation", "segment": seg["name"],
+                        "rotation_std": 0.05, "heading_std": 0.1, "noise": 0.01} for seg in spec["segments"]]
+    model = load_model(spec)
+    sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=4))
+    fast = estimate(model, sim.recording).output
+    assert compiled.frame_statics(fast.layout, tuple(range(len(model.sensors)))) is not None  # (the kernel's frames)
     monkeypatch.setattr(compiled, "ENABLED", False)
     ref = estimate(model, sim.recording).output
     assert np.max(np.abs(fast.mean - ref.mean) / ref.std) < 1e-8

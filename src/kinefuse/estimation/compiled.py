@@ -1,24 +1,24 @@
-"""Frames of marker, pose and goniometer readings evaluated by one compiled function (numba): the forward kinematics
-of the body's joint plan, the readings' residuals and their Jacobian in state coordinates, whitened, in one loop
-nest.
+"""Frames of marker, pose, fused-orientation and goniometer readings evaluated by one compiled function (numba): the
+forward kinematics of the body's joint plan, the readings' residuals and their Jacobian in state coordinates,
+whitened, in one loop nest.
 
 What it computes is what :meth:`.filter._Frame.measure` computes through :func:`..model.kinematics.forward`
 (``rates=False``, ``columns=True``), :func:`.assemble.stack` (the sensors' ``evaluate_many``) and the products
-with ``∂p/∂β`` and ``∂p/∂α``, for frames whose readings are all markers, pose sensors or goniometers (an IK
-setup's coordinate tasks are goniometers): the same formulas, one segment, coordinate and reading at a time,
-instead of a few hundred small array operations, which were most of such a frame's time
+with ``∂p/∂β`` and ``∂p/∂α``, for frames whose readings are all markers, pose sensors, fused IMU orientations or
+goniometers (an IK setup's coordinate tasks are goniometers): the same formulas, one segment, coordinate and
+reading at a time, instead of a few hundred small array operations, which were most of such a frame's time
 (``bench/profile_frame.py``). ``∂x/∂p`` has a few nonzero columns per reading (the offsets of its chain, its own
 placement), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T`` only, not formed as a dense product. The
 results agree with the array path to rounding (the order of the floating-point operations differs):
 ``tests/test_compiled.py`` compares the two on OpenSim's and the built-in bodies.
 
 It takes the joints of :mod:`..model.jointplan` (hinges, Euler and custom joints with unit axes, ball, free and
-two-axis joints); the custom joints' functions are evaluated in Python first, as the plan does. A body with a
-joint the plan leaves to :meth:`..model.joints.Joint.jet`, a frame with another kind of sensor (those that read
-rates: gyroscopes, accelerometers; orientation sensors and magnetometers), a non-finite state,
-``KINEFUSE_COMPILED=0`` or a missing numba take the array path. numba is imported when a layout first has such a
-frame (:func:`prepare`, before the filter's timed loop), not with kinefuse; its machine code is cached next to
-this file (``cache=True``): the first run on a machine compiles the kernel (about 8 s), later runs load it (about
+two-axis joints); the custom joints' functions are evaluated in Python first, as the plan does. The array path
+takes the rest: a body with a joint the plan leaves to :meth:`..model.joints.Joint.jet`, a frame with another
+kind of sensor (gyroscopes and accelerometers, which read rates; magnetometers), a non-finite state, and every
+frame with ``KINEFUSE_COMPILED=0`` or without numba. numba is imported when a layout first has such a frame
+(:func:`prepare`, before the filter's timed loop), not with kinefuse; its machine code is cached next to this
+file (``cache=True``): the first run on a machine compiles the kernel (about 8 s), later runs load it (about
 0.35 s with the import).
 """
 
@@ -34,6 +34,7 @@ from ..model.jointplan import _values, plan_of
 from ..model.rotations import _HORNER_TABLE, _SERIES_ANGLE
 from ..sensors.goniometer import Goniometer
 from ..sensors.marker import Marker
+from ..sensors.orientation import Orientation
 from ..sensors.pose import Pose
 
 #: False: every frame takes the array path (the reference the tests compare with); the environment variable
@@ -58,7 +59,9 @@ def _get_kernel():
 @dataclass(frozen=True, eq=False)
 class _Kind:
     """The readings of one kind in a frame: points (markers, and the positions of pose sensors), rotations (the
-    orientations of pose sensors) or goniometers. ``W`` parameters each (3, 3, 2)."""
+    orientations of pose sensors and of fused IMU orientations) or goniometers. ``W`` parameters each: a
+    position (3); a rotation vector and a heading (4; a pose sensor's heading is 0 and not estimated); a gain and
+    a bias (2)."""
 
     key: np.ndarray  # (K,) each reading's segment (points, rotations) or coordinate (goniometers)
     rows: np.ndarray  # (K,) its first row in the frame's residual vector
@@ -67,7 +70,8 @@ class _Kind:
     pidx: np.ndarray  # ... and into the parameter vector p
     cols: np.ndarray  # (K, W) each parameter's index in p, -1 where not estimated
     at: tuple[int, ...]  # (K,) the reading's sensor, as a position in the frame's sensors
-    part: slice  # the part of the sensor's reading it takes
+    parts: tuple[slice, ...]  # (K,) the part of that sensor's reading it takes
+    width: int  # the components of the reading it takes
 
     def values(self, p: np.ndarray) -> np.ndarray:
         out = self.prior.copy()
@@ -76,8 +80,8 @@ class _Kind:
         return out
 
     def readings(self, present: list[tuple[int, np.ndarray]]) -> np.ndarray:
-        w = self.part.stop - self.part.start
-        return np.array([present[j][1][self.part] for j in self.at], dtype=np.float64).reshape(-1, w)
+        return np.array([present[j][1][sl] for j, sl in zip(self.at, self.parts)],
+                        dtype=np.float64).reshape(-1, self.width)
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,11 +95,14 @@ class FramePlan:
     z: tuple[np.ndarray, np.ndarray, np.ndarray]  # the readings of each kind: (K, 3), (K, 4), (K, 1)
 
 
-#: the sensor types the kernel takes, and the kinds (with the parameters and the part of the reading) of each
-_TAKES = {Marker: ((0, slice(0, 3), slice(0, 3)),),
-          Pose: ((0, slice(0, 3), slice(0, 3)), (1, slice(3, 6), slice(3, 7))),
-          Goniometer: ((2, slice(0, 2), slice(0, 1)),)}
-_ROW_OFFSET = {0: 0, 1: 3, 2: 0}  # a kind's first row within its sensor's rows (a pose's rotation after its position)
+#: the sensor types the kernel takes: per type, the kinds of its readings (0 points, 1 rotations, 2 goniometers),
+#: each with its parameters, the part of the reading and its first row among the sensor's rows
+_TAKES = {Marker: ((0, slice(0, 3), slice(0, 3), 0),),
+          Pose: ((0, slice(0, 3), slice(0, 3), 0), (1, slice(3, 6), slice(3, 7), 3)),
+          Orientation: ((1, slice(0, 4), slice(0, 4), 0),),
+          Goniometer: ((2, slice(0, 2), slice(0, 1), 0),)}
+_WIDTH = (3, 4, 2)  # each kind's parameters
+_READ = (3, 4, 1)  # each kind's reading components
 
 
 def body_arrays(body) -> tuple | None:
@@ -153,19 +160,21 @@ def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
     off_cols = np.full(3 * S, -1, dtype=np.int64)
     off_cols[np.asarray(params.offset_flat, dtype=np.int64)] = np.arange(len(params.offset_flat))
     own_of = {i: dict(zip(own.tolist(), pidx.tolist())) for i, own, pidx in params.sensor_slices}
-    parts: list[dict[str, list]] = [{f: [] for f in ("key", "rows", "prior", "flat", "pidx", "cols", "at")}
+    parts: list[dict[str, list]] = [{f: [] for f in ("key", "rows", "prior", "flat", "pidx", "cols", "at", "parts")}
                                     for _ in range(3)]
     start = 0
     for j, i in enumerate(sensors):
         s = layout.sensors[i]
-        for kind, psl, _ in _TAKES[type(s)]:
+        for kind, psl, zsl, row in _TAKES[type(s)]:
             d = parts[kind]
-            b, w = len(d["rows"]), psl.stop - psl.start
+            b, w = len(d["rows"]), _WIDTH[kind]
             d["key"].append(s.coord if kind == 2 else s.segment)
-            d["rows"].append(start + _ROW_OFFSET[kind])
-            d["prior"].append(s.mean[psl])
+            d["rows"].append(start + row)
+            prior = np.zeros(w)  # (a pose sensor's rotation has no heading: 0, not estimated)
+            prior[: psl.stop - psl.start] = s.mean[psl]
+            d["prior"].append(prior)
             c = [-1] * w
-            for o in range(w):
+            for o in range(psl.stop - psl.start):
                 pc = own_of.get(i, {}).get(psl.start + o)
                 if pc is not None:
                     c[o] = pc
@@ -173,14 +182,15 @@ def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
                     d["pidx"].append(pc)
             d["cols"].append(c)
             d["at"].append(j)
+            d["parts"].append(zsl)
         start += s.tangent_dim
     kinds = []
     for kind, d in enumerate(parts):
-        w = 2 if kind == 2 else 3
-        part = {0: slice(0, 3), 1: slice(3, 7), 2: slice(0, 1)}[kind]
+        w = _WIDTH[kind]
         ints = lambda a: np.array(a, dtype=np.int64)  # noqa: E731
         kinds.append(_Kind(ints(d["key"]), ints(d["rows"]), np.array(d["prior"], dtype=np.float64).reshape(-1, w),
-                           ints(d["flat"]), ints(d["pidx"]), ints(d["cols"]).reshape(-1, w), tuple(d["at"]), part))
+                           ints(d["flat"]), ints(d["pidx"]), ints(d["cols"]).reshape(-1, w), tuple(d["at"]),
+                           tuple(d["parts"]), _READ[kind]))
     # (every array the kernel takes is writable: numba types a read-only array apart, and would compile the
     # kernel again for it)
     noise = np.concatenate([layout.sensors[i].noise for i in sensors]).astype(np.float64)
@@ -221,7 +231,7 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
                    np.array(f1, dtype=np.float64), np.array(tf0, dtype=np.float64), np.array(tf1, dtype=np.float64),
                    *plan.body, plan.off_cols,
                    pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
-                   rts.key, rts.rows, rts.values(p_vec), rts.cols, rz,
+                   rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, np.array(L.body.up, dtype=np.float64),
                    gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
                    plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
 
@@ -232,7 +242,8 @@ def prepare(layout) -> None:
     ids = tuple(i for i, s in enumerate(layout.sensors) if type(s) in _TAKES)
     statics = frame_statics(layout, ids) if ids else None
     if statics is not None:
-        present = [(i, np.r_[np.zeros(3), 1.0, np.zeros(3)][: layout.sensors[i].dim]) for i in ids]
+        present = [(i, {3: np.zeros(3), 7: np.r_[np.zeros(3), 1.0, np.zeros(3)], 4: np.r_[1.0, np.zeros(3)],
+                        1: np.zeros(1)}[layout.sensors[i].dim]) for i in ids]
         evaluate(frame_plan(statics, present), layout, np.zeros(layout.size), True)
 
 
@@ -250,7 +261,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
               ex_segs, ex_index, ex_coord, ex_joint, ex_comp, horner, series_s,
               tr_segs, tr_const, tr_row, tr_coord, tr_axis, free_segs, free_first, free_trans, is_free,
               parents, frame_R, ident, coord_segment, chain_coords, chain_segments,
-              off_cols, mseg, mrow, mpos, own_cols, z, rseg, rrow, rrho, rown, rq,
+              off_cols, mseg, mrow, mpos, own_cols, z, rseg, rrow, rrho, rown, rq, up,
               gcoord, grow, gpar, gown_cols, gz, noise, TT, nbeta, N, with_params):
     """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
     :mod:`..model.jointplan`, :func:`..model.kinematics._assemble`, :meth:`..sensors.marker.Marker.evaluate_many`,
@@ -480,9 +491,12 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             Ha[i0, j - nbeta] = acc0[j]
             Ha[i0 + 1, j - nbeta] = acc1[j]
             Ha[i0 + 2, j - nbeta] = acc2[j]
-    # the rotations: R_pred = R_k exp(ρ), r = log(conj(q_pred) ⊗ q_meas) / σ; ∂/∂θ_c = Jl(r)⁻¹ R_predᵀ h_c on the
-    # chain of k; ∂/∂ρ = Jl(r)⁻¹ Jr(ρ)
+    # the rotations: R_pred = Rv(ψ) R_k exp(ρ) (Rv a turn by the heading ψ about the vertical; a pose sensor's
+    # ψ is 0), r = log(conj(q_pred) ⊗ q_meas) / σ; ∂/∂θ_c = Jl(r)⁻¹ R_predᵀ Rv h_c on the chain of k;
+    # ∂/∂ρ = Jl(r)⁻¹ Jr(ρ), ∂/∂ψ = Jl(r)⁻¹ R_predᵀ up
     Rp = np.empty((3, 3))
+    Rv = np.empty((3, 3))
+    RvR = np.empty((3, 3))
     Jr = np.empty((3, 3))
     Ji = np.empty((3, 3))
     Mt = np.empty((3, 3))
@@ -490,6 +504,33 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
     for i in range(rseg.shape[0]):
         k = rseg[i]
         i0 = rrow[i]
+        # Rv = exp(ψ up), by the same Rodrigues coefficients as the rotation vectors
+        psi = rrho[i, 3]
+        for a in range(3):
+            r[a] = psi * up[a]
+        ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        if ss < series_s:
+            A = 0.0
+            B = 0.0
+            for col in range(horner.shape[1]):
+                A = A * ss + horner[0, col]
+                B = B * ss + horner[1, col]
+        else:
+            th = math.sqrt(ss)
+            A = math.sin(th) / th
+            B = (1 - math.cos(th)) / th**2
+        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
+        Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
+        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
+        for a in range(3):
+            for b in range(3):
+                Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+        for a in range(3):
+            for b in range(3):
+                Rv[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+        for a in range(3):
+            for b in range(3):
+                RvR[a, b] = Rv[a, 0] * R[k, 0, b] + Rv[a, 1] * R[k, 1, b] + Rv[a, 2] * R[k, 2, b]
         for a in range(3):
             r[a] = rrho[i, a]
         ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
@@ -519,7 +560,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
                 Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]  # Jr(ρ) = Jl(−ρ)
         for a in range(3):
             for b in range(3):
-                Rp[a, b] = R[k, a, 0] * E[0, b] + R[k, a, 1] * E[1, b] + R[k, a, 2] * E[2, b]
+                Rp[a, b] = RvR[a, 0] * E[0, b] + RvR[a, 1] * E[1, b] + RvR[a, 2] * E[2, b]
         # q_pred (Shepperd's method, w >= 0, normalised)
         tr = Rp[0, 0] + Rp[1, 1] + Rp[2, 2]
         best, kk = tr, 0
@@ -581,6 +622,13 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         for a in range(3):  # Jl(r)⁻¹ R_predᵀ
             for b in range(3):
                 Mt[a, b] = Ji[a, 0] * Rp[b, 0] + Ji[a, 1] * Rp[b, 1] + Ji[a, 2] * Rp[b, 2]
+        for a in range(3):  # the heading's column, Jl(r)⁻¹ R_predᵀ up, kept in Jr's place until it is needed
+            E[a, 0] = Mt[a, 0] * up[0] + Mt[a, 1] * up[1] + Mt[a, 2] * up[2]
+        for a in range(3):  # ... then Jl(r)⁻¹ R_predᵀ Rv
+            for b in range(3):
+                row[b] = Mt[a, 0] * Rv[0, b] + Mt[a, 1] * Rv[1, b] + Mt[a, 2] * Rv[2, b]
+            for b in range(3):
+                Mt[a, b] = row[b]
         for c in range(n):
             if not chain_coords[k, c]:
                 continue
@@ -589,13 +637,14 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         if not with_params:
             continue
         ne = 0
-        for o in range(3):
+        for o in range(4):
             col = rown[i, o]
             if col < 0:
                 continue
             ecol[ne] = col
-            for a in range(3):  # (Jl(r)⁻¹ Jr(ρ))[a, o]
-                evals[a, ne] = (Ji[a, 0] * Jr[0, o] + Ji[a, 1] * Jr[1, o] + Ji[a, 2] * Jr[2, o]) * (1.0 / noise[i0 + a])
+            for a in range(3):  # (Jl(r)⁻¹ Jr(ρ))[a, o]; the heading's Jl(r)⁻¹ R_predᵀ up
+                v = (Ji[a, 0] * Jr[0, o] + Ji[a, 1] * Jr[1, o] + Ji[a, 2] * Jr[2, o]) if o < 3 else E[a, 0]
+                evals[a, ne] = v * (1.0 / noise[i0 + a])
             ne += 1
         if ne == 0:
             continue
