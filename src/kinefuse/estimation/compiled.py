@@ -265,10 +265,10 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
               gcoord, grow, gpar, gown_cols, gz, noise, TT, nbeta, N, with_params):
     """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
     :mod:`..model.jointplan`, :func:`..model.kinematics._assemble`, :meth:`..sensors.marker.Marker.evaluate_many`,
-    :meth:`..sensors.pose.Pose._linearise` and :meth:`..sensors.goniometer.Goniometer.evaluate_many`. Points
-    (``mseg`` ...: markers and the positions of pose sensors), rotations (``rseg`` ...: the orientations of pose
-    sensors) and goniometers (``gcoord`` ...), each with its rows, parameters, their columns in ``p`` and its
-    readings."""
+    :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian` and
+    :meth:`..sensors.goniometer.Goniometer.evaluate_many`. Points (``mseg`` ...: markers and the positions of pose
+    sensors), rotations (``rseg`` ...: the orientations of pose sensors and fused IMU orientations) and
+    goniometers (``gcoord`` ...), each with its rows, parameters, their columns in ``p`` and its readings."""
     n = q.shape[0]
     S = parents.shape[0]
     M = mseg.shape[0]
