@@ -17,9 +17,10 @@ import time
 import numpy as np
 
 from kinefuse.api import estimate
-from kinefuse.estimation.options import EstimationOptions
 from kinefuse.sensors import load_model
 from kinefuse.sim.simulate import SimOptions, simulate
+
+from common import relinearise_options  # (bench/, the script's folder, is on sys.path)
 
 TIMES = (1.0, 2.0, 4.0, 8.0)
 
@@ -38,10 +39,8 @@ def main() -> None:
         sim = simulate(model, SimOptions(duration=a.duration, rate=a.rate, seed=seed))
         truth = lambda n: sim.truth[:, sim.truth_columns.index(n)]  # noqa: E731
         for setting in a.relinearise.split(","):
-            B, _, L = setting.partition("+")
             t0 = time.perf_counter()
-            res = estimate(model, sim.recording, options=EstimationOptions(relinearise=int(B),
-                                                                           relinearise_lag=int(L or 0)))
+            res = estimate(model, sim.recording, options=relinearise_options(setting))
             seconds = time.perf_counter() - t0
             names = res.output.layout.params.names
             z_params, z_hand = [], []

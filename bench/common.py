@@ -1,4 +1,5 @@
-"""What the bench scripts share: ``key=value`` overrides of estimation options from the command line."""
+"""What the bench scripts share: ``key=value`` overrides of estimation options from the command line, and the
+``B+L`` settings of the relinearised filter."""
 
 from __future__ import annotations
 
@@ -13,3 +14,12 @@ def option_value(text: str) -> bool | int | float | str:
         except ValueError:
             pass
     return text
+
+
+def relinearise_options(setting: str):
+    """The :class:`~kinefuse.estimation.options.EstimationOptions` of a setting ``B`` (``relinearise = B``; 0: the
+    plain filter) or ``B+L`` (with ``relinearise_lag = L``)."""
+    from kinefuse.estimation.options import EstimationOptions
+
+    block, _, lag = setting.partition("+")
+    return EstimationOptions(relinearise=int(block), relinearise_lag=int(lag or 0))

@@ -16,9 +16,10 @@ import argparse
 from threadpoolctl import threadpool_limits
 
 from kinefuse.api import estimate
-from kinefuse.estimation.options import EstimationOptions
 from kinefuse.sensors import load_model
 from kinefuse.sim.simulate import SimOptions, simulate
+
+from common import relinearise_options  # (bench/, the script's folder, is on sys.path)
 
 
 def main() -> None:
@@ -32,10 +33,7 @@ def main() -> None:
     model = load_model(a.model)
     sim = simulate(model, SimOptions(duration=a.seconds, rate=a.rate, seed=1))
     settings = a.settings.split(",")
-    options = {}
-    for s in settings:
-        B, _, L = s.partition("+")
-        options[s] = EstimationOptions(relinearise=int(B), relinearise_lag=int(L or 0))
+    options = {s: relinearise_options(s) for s in settings}
     best = dict.fromkeys(settings, 0.0)
     with threadpool_limits(1):
         for _ in range(a.rounds):

@@ -198,7 +198,7 @@ class _Frame:
     def measure(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         L = self.layout
         out = None
-        if self.compiled is not None:  # every reading a marker: one compiled evaluation, already whitened
+        if self.compiled is not None:  # every reading one the kernel takes: one compiled evaluation, whitened
             out = compiled.evaluate(self.compiled, L, X, self.use_params)
         if out is not None:
             r, H, Ha = out
@@ -248,7 +248,8 @@ class _FrameStatics:
     rates: bool  # whether the kinematics need rates
     rows: tuple[tuple[int, slice], ...]  # (sensor, its rows of the frame's residual vector)
     by_dim: dict[int, tuple[list[int], np.ndarray]]  # reading dimension d -> (sensors, their (k, d) rows)
-    compiled: tuple | None = None  # every reading a marker: the compiled evaluation's statics
+    compiled: tuple | None = None  # every reading one the kernel takes (markers, poses, orientations,
+    # goniometers): the compiled evaluation's statics (:func:`.compiled.frame_statics`)
 
 
 def _at_prior(layout: StateLayout) -> tuple[np.ndarray, list[np.ndarray]]:
