@@ -52,6 +52,9 @@ def _get_kernel():
         except ImportError:  # pragma: no cover - numba is a dependency; kept for a broken install
             _kernel = False
         else:
+            global _rodrigues, _three_rows  # (compiled first: numba resolves the kernel's calls when compiling it)
+            _rodrigues = numba.njit(cache=True, nogil=True, inline="always")(_rodrigues)
+            _three_rows = numba.njit(cache=True, nogil=True, inline="always")(_three_rows)
             _kernel = numba.njit(cache=True, nogil=True)(_evaluate)
     return _kernel
 
@@ -331,27 +334,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         for a in range(3):
             ci = ex_index[e, a]
             r[a] = q[ci] if ci < n else 0.0
-        ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-        if ss < series_s:
-            A = 0.0
-            B = 0.0
-            C = 0.0
-            for col in range(horner.shape[1]):
-                A = A * ss + horner[0, col]
-                B = B * ss + horner[1, col]
-                C = C * ss + horner[2, col]
-        else:
-            th = math.sqrt(ss)
-            st, ct = math.sin(th), math.cos(th)
-            A = st / th
-            B = (1 - ct) / th**2
-            C = (th - st) / th**3
-        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
-        Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
-        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
-        for a in range(3):
-            for b in range(3):
-                Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
         k = ex_segs[e]
         for a in range(3):
             for b in range(3):
@@ -446,9 +429,8 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             H[i0 + 2, c] = (h[c, 0] * rel[1] - h[c, 1] * rel[0] + u[c, 2]) * (1.0 / noise[i0 + 2])
         if not with_params:
             continue
-        # ∂x/∂p has a few nonzero columns per marker (the offsets of its chain, its placement): ∂x/∂β = ∂x/∂p T
-        # and ∂x/∂α = ∂x/∂p T_α are sums over those rows of [T | T_α], into local rows (which the compiler
-        # vectorises; sums into H itself it cannot, not knowing that H and T are apart)
+        # ∂x/∂p has a few nonzero columns per point (the offsets of its chain, its placement): their values and
+        # columns, summed over the rows of [T | T_α] by _three_rows
         ne = 0
         for m in range(S):
             if not chain_segments[k, m]:
@@ -470,27 +452,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             for a in range(3):
                 evals[a, ne] = R[k, a, o] * (1.0 / noise[mrow[i] + a])
             ne += 1
-        for j in range(width):
-            acc0[j] = 0.0
-            acc1[j] = 0.0
-            acc2[j] = 0.0
-        for e in range(ne):
-            trow = TT[ecol[e]]
-            v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
-            for j in range(width):
-                t_j = trow[j]
-                acc0[j] += v0 * t_j
-                acc1[j] += v1 * t_j
-                acc2[j] += v2 * t_j
-        i0 = mrow[i]
-        for j in range(nbeta):
-            H[i0, c0 + j] = acc0[j]
-            H[i0 + 1, c0 + j] = acc1[j]
-            H[i0 + 2, c0 + j] = acc2[j]
-        for j in range(nbeta, width):
-            Ha[i0, j - nbeta] = acc0[j]
-            Ha[i0 + 1, j - nbeta] = acc1[j]
-            Ha[i0 + 2, j - nbeta] = acc2[j]
+        _three_rows(H, Ha, mrow[i], ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
     # the rotations: R_pred = Rv(ψ) R_k exp(ρ) (Rv a turn by the heading ψ about the vertical; a pose sensor's
     # ψ is 0), r = log(conj(q_pred) ⊗ q_meas) / σ; ∂/∂θ_c = Jl(r)⁻¹ R_predᵀ Rv h_c on the chain of k;
     # ∂/∂ρ = Jl(r)⁻¹ Jr(ρ), ∂/∂ψ = Jl(r)⁻¹ R_predᵀ up
@@ -508,23 +470,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         psi = rrho[i, 3]
         for a in range(3):
             r[a] = psi * up[a]
-        ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-        if ss < series_s:
-            A = 0.0
-            B = 0.0
-            for col in range(horner.shape[1]):
-                A = A * ss + horner[0, col]
-                B = B * ss + horner[1, col]
-        else:
-            th = math.sqrt(ss)
-            A = math.sin(th) / th
-            B = (1 - math.cos(th)) / th**2
-        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
-        Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
-        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
-        for a in range(3):
-            for b in range(3):
-                Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+        A, B, _ = _rodrigues(r, horner, series_s, Kr, Q)
         for a in range(3):
             for b in range(3):
                 Rv[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
@@ -533,27 +479,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
                 RvR[a, b] = Rv[a, 0] * R[k, 0, b] + Rv[a, 1] * R[k, 1, b] + Rv[a, 2] * R[k, 2, b]
         for a in range(3):
             r[a] = rrho[i, a]
-        ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-        if ss < series_s:
-            A = 0.0
-            B = 0.0
-            C = 0.0
-            for col in range(horner.shape[1]):
-                A = A * ss + horner[0, col]
-                B = B * ss + horner[1, col]
-                C = C * ss + horner[2, col]
-        else:
-            th = math.sqrt(ss)
-            st, ct = math.sin(th), math.cos(th)
-            A = st / th
-            B = (1 - ct) / th**2
-            C = (th - st) / th**3
-        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
-        Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
-        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
-        for a in range(3):
-            for b in range(3):
-                Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
         for a in range(3):
             for b in range(3):
                 E[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
@@ -648,26 +574,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             ne += 1
         if ne == 0:
             continue
-        for j in range(width):
-            acc0[j] = 0.0
-            acc1[j] = 0.0
-            acc2[j] = 0.0
-        for e in range(ne):
-            trow = TT[ecol[e]]
-            v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
-            for j in range(width):
-                t_j = trow[j]
-                acc0[j] += v0 * t_j
-                acc1[j] += v1 * t_j
-                acc2[j] += v2 * t_j
-        for j in range(nbeta):
-            H[i0, c0 + j] = acc0[j]
-            H[i0 + 1, c0 + j] = acc1[j]
-            H[i0 + 2, c0 + j] = acc2[j]
-        for j in range(nbeta, width):
-            Ha[i0, j - nbeta] = acc0[j]
-            Ha[i0 + 1, j - nbeta] = acc1[j]
-            Ha[i0 + 2, j - nbeta] = acc2[j]
+        _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
     # the goniometers: reading gain θ_c + bias; ∂/∂θ_c = gain, ∂/∂gain = θ_c, ∂/∂bias = 1
     for i in range(grow.shape[0]):
         j = grow[i]
@@ -690,3 +597,58 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         for jj in range(nbeta, width):
             Ha[j, jj - nbeta] = acc0[jj]
     return res, H, Ha
+
+
+def _rodrigues(r, horner, series_s, Kr, Q):
+    """The Rodrigues coefficients ``A, B, C`` of ``|r|²`` (:func:`..model.rotations._abc_scalar`: the series
+    below ``series_s``, the closed forms beyond), with ``Kr = [r]x`` and ``Q = [r]x²`` filled in."""
+    ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    if ss < series_s:
+        A = 0.0
+        B = 0.0
+        C = 0.0
+        for col in range(horner.shape[1]):
+            A = A * ss + horner[0, col]
+            B = B * ss + horner[1, col]
+            C = C * ss + horner[2, col]
+    else:
+        th = math.sqrt(ss)
+        st, ct = math.sin(th), math.cos(th)
+        A = st / th
+        B = (1 - ct) / th**2
+        C = (th - st) / th**3
+    Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
+    Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
+    Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
+    for a in range(3):
+        for b in range(3):
+            Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+    return A, B, C
+
+
+def _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2):
+    """Rows ``i0 .. i0 + 2`` of ``H``'s parameter columns (from ``c0``) and of ``H_α``: ``∂r/∂p [T | T_α]`` for a
+    reading whose ``∂r/∂p`` has the ``ne`` nonzero columns ``ecol`` with the values ``evals`` (3 x ne). Summed
+    into the local rows ``acc*`` first (inlined: which the compiler vectorises; sums into ``H`` itself it cannot,
+    not knowing that ``H`` and ``T`` are apart: 0.21 against 0.065 ms per gait2354 evaluation)."""
+    width = TT.shape[1]
+    for j in range(width):
+        acc0[j] = 0.0
+        acc1[j] = 0.0
+        acc2[j] = 0.0
+    for e in range(ne):
+        trow = TT[ecol[e]]
+        v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
+        for j in range(width):
+            t_j = trow[j]
+            acc0[j] += v0 * t_j
+            acc1[j] += v1 * t_j
+            acc2[j] += v2 * t_j
+    for j in range(nbeta):
+        H[i0, c0 + j] = acc0[j]
+        H[i0 + 1, c0 + j] = acc1[j]
+        H[i0 + 2, c0 + j] = acc2[j]
+    for j in range(nbeta, width):
+        Ha[i0, j - nbeta] = acc0[j]
+        Ha[i0 + 1, j - nbeta] = acc1[j]
+        Ha[i0 + 2, j - nbeta] = acc2[j]
