@@ -229,3 +229,34 @@ def test_the_kernel_is_used_on_marker_frames():
     layout, _, present, _ = _case("gait2354", "all")
     assert _Frame(layout, present, True).compiled is not None
     assert Path(compiled.__file__).name == "compiled.py"
+
+
+def test_without_a_place_to_cache_the_kernel_every_frame_takes_the_array_path(tmp_path):
+    """Where numba can cache machine code nowhere (here: no cache locator at all), the kernel is not built and the
+    filter runs on the array path, with the same estimates; a fresh process, so that this one's kernel is not
+    reused."""
+    script = tmp_path / "no_cache.py"
+    script.write_text(
+        "import numpy as np\n"
+        "from numba.core import caching\n"
+        "(getattr(caching, 'CacheImpl', None) or caching._CacheImpl)._locator_classes = []\n"
+        "from kinefuse.api import estimate\n"
+        "from kinefuse.estimation import compiled\n"
+        "from kinefuse.sensors import load_model\n"
+        "from kinefuse.sim.simulate import SimOptions, simulate\n"
+        "model = load_model('arm7')\n"
+        "sim = simulate(model, SimOptions(duration=0.5, rate=50.0, seed=1))\n"
+        "res = estimate(model, sim.recording)\n"
+        "assert compiled._get_kernel() is False\n"
+        "np.save('mean.npy', res.output.mean)\n")
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, str(script)], cwd=tmp_path, check=True)
+    from kinefuse.api import estimate
+    from kinefuse.sensors import load_model
+    from kinefuse.sim.simulate import SimOptions, simulate
+
+    model = load_model("arm7")
+    ref = estimate(model, simulate(model, SimOptions(duration=0.5, rate=50.0, seed=1)).recording).output
+    assert np.max(np.abs(np.load(tmp_path / "mean.npy") - ref.mean) / ref.std) < 1e-8

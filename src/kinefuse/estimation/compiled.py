@@ -45,17 +45,26 @@ _kernel = None  # the compiled function, once built; False when numba is not the
 
 
 def _get_kernel():
+    """The compiled kernel, built on first use; False (every frame on the array path) without numba, or where
+    numba has nowhere to cache machine code (neither this package's folder nor the user's cache directory is
+    writable: ``NUMBA_CACHE_DIR`` names one), since compiling it in every process would cost more than the
+    array path saves on most trials."""
     global _kernel
     if _kernel is None:
         try:
             import numba
-        except ImportError:  # pragma: no cover - numba is a dependency; kept for a broken install
+        except ImportError:  # numba is a dependency; kept for a broken install
             _kernel = False
-        else:
-            global _rodrigues, _three_rows  # (compiled first: numba resolves the kernel's calls when compiling it)
-            _rodrigues = numba.njit(cache=True, nogil=True, inline="always")(_rodrigues)
-            _three_rows = numba.njit(cache=True, nogil=True, inline="always")(_three_rows)
-            _kernel = numba.njit(cache=True, nogil=True)(_evaluate)
+            return _kernel
+        global _rodrigues, _three_rows  # (compiled first: numba resolves the kernel's calls when compiling it)
+        try:
+            rodrigues = numba.njit(cache=True, nogil=True, inline="always")(_rodrigues)
+            three_rows = numba.njit(cache=True, nogil=True, inline="always")(_three_rows)
+            kernel = numba.njit(cache=True, nogil=True)(_evaluate)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            _kernel = False
+            return _kernel
+        _rodrigues, _three_rows, _kernel = rodrigues, three_rows, kernel
     return _kernel
 
 
