@@ -95,7 +95,8 @@ class EstimationOptions:
     feet at 2.0-3.3 deg RMSE with error/std 0.7-1.05 (the smoother's 2.3-3.0 deg). It costs 2.5 times the
     filter's time on fullbody (without the lag 1.9; 10 frames of lag 2.3; ``python bench/speed_relinearise.py``)
     and keeps 2 (B + L) covariances in memory where ``relinearise`` alone keeps 2 B (50 MB for fullbody with
-    25 + 25). On arm7 it changes little (``python
+    25 + 25). Blocks of 50 with 25 of lag do as well (the hand lever +8.7, +3.1, +5.4 mm; fullbody over 60 s 4.2
+    mm, 10 beyond 2 stds) at 2.2 times the filter's time. On arm7 it changes little (``python
     bench/accuracy_relinearise.py``). Measured 2026-12-15; docs/error_bars.md"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
