@@ -1,19 +1,22 @@
-"""The compiled evaluation of frames of markers, pose sensors, fused IMU orientations and goniometers
-(kinefuse.estimation.compiled): the forward kinematics of the joint plan, the readings' residuals and their
-whitened Jacobian in state coordinates in one numba function.
+"""The compiled evaluation of frames of markers, pose sensors, fused IMU orientations, gyroscopes, accelerometers and
+goniometers (kinefuse.estimation.compiled): the forward kinematics of the joint plan (with the rates where a
+sensor reads them), the readings' residuals and their whitened Jacobian in state coordinates in one numba
+function.
 
 Checked:
 - on OpenSim's gait2354, Rajagopal and arm26 bodies, the built-in fullbody and arm7, and the custom body of
   tests/test_fast_custom_joint.py with every planned joint kind (free, ball, axis2, Euler, hinge, fixed; custom
   joints with constant turns before and between driven axes, constant shifts, spline, polynomial, multiplier,
   composite and piecewise-linear functions, a translation-only joint), with markers on every segment,
-  goniometers, pose sensors and orientation sensors (rows interleaved), the parameters estimated (joint offsets,
-  placements, sensor rotations, headings, gains and biases) or not: a frame's residuals, Jacobian and held combinations' Jacobian equal the
+  goniometers, pose sensors, orientation sensors, gyroscopes and accelerometers (rows interleaved), the
+  parameters estimated (joint offsets, placements, sensor rotations, headings, gains and biases) or not, at
+  states with random rates: a frame's residuals, Jacobian and held combinations' Jacobian equal the
   array path's (``forward`` and ``stack``) to rounding at random states;
-- the Jacobian equals central differences of the residuals;
-- a frame with another kind of sensor (a gyroscope), a body with a joint the plan does not take and a non-finite
-  state take the array path;
-- the filter's estimates are the same both ways (markers, pose sensors).
+- the Jacobian equals central differences of the residuals, the rates' columns included;
+- a frame with another kind of sensor (a magnetometer), a body with a joint the plan does not take and a
+  non-finite state take the array path, and so does every frame where numba can cache nothing;
+- the filter's estimates are the same both ways (markers, pose sensors, fused orientations, accelerometers and
+  gyroscopes).
 """
 
 from __future__ import annotations
@@ -29,7 +32,9 @@ from kinefuse.estimation.filter import _Frame, build_layout, initial_state
 from kinefuse.estimation.options import EstimationOptions
 from kinefuse.model.body import Body
 from kinefuse.model.spec import load_spec, parse_spec
+from kinefuse.sensors.accel import Accel
 from kinefuse.sensors.goniometer import Goniometer
+from kinefuse.sensors.gyro import Gyro
 from kinefuse.sensors.marker import Marker
 from kinefuse.sensors.orientation import Orientation
 from kinefuse.sensors.pose import Pose
@@ -44,7 +49,7 @@ def _body(name: str) -> Body:
     return load_spec(name).body
 
 
-def _sensors(body: Body, rng) -> tuple:
+def _sensors(body: Body, rng, imus: bool = True) -> tuple:
     """Two markers per segment (placements estimated, std 1 cm), a goniometer after every third marker (gain and
     bias estimated) and a pose sensor on every other segment (placement and rotation estimated, the rotation's x
     component known), so that the three kinds' rows interleave."""
@@ -64,12 +69,20 @@ def _sensors(body: Body, rng) -> tuple:
         if k % 3 == 0:
             out.append(Orientation(name=f"O{k}", segment=k, mean=np.r_[rng.normal(size=3) * 0.3, 0.4],
                                    std=np.array([0.05, 0.0, 0.05, 0.1]), noise=np.full(3, 0.015)))
+        if imus and k % 3 == 1:
+            out.append(Gyro(name=f"Y{k}", segment=k, mean=np.r_[rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.01],
+                            std=np.array([0.05, 0.05, 0.0, 0.01, 0.01, 0.01]), noise=np.full(3, 0.01)))
+            out.append(Accel(name=f"A{k}", segment=k,
+                             mean=np.r_[rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.1],
+                             std=np.array([0.01, 0.01, 0.01, 0.05, 0.0, 0.05, 0.1, 0.1, 0.1]), noise=np.full(3, 0.1)))
     return tuple(out)
 
 
 def _reading(sensor, rng) -> np.ndarray:
     if sensor.kind == "goniometer":
         return rng.normal(size=1) * 0.05 + 1.0
+    if sensor.kind == "accel":
+        return rng.normal(size=3) * 2.0 + np.array([0.0, 0.0, 9.81])
     if sensor.kind in ("pose", "orientation"):  # (a position and) a unit quaternion within about 60 deg of the identity
         q = np.r_[1.0, rng.normal(size=3) * 0.3]
         return np.r_[rng.normal(size=3) * 0.05, q / np.linalg.norm(q)] if sensor.kind == "pose" else q / np.linalg.norm(q)
@@ -132,14 +145,14 @@ def test_the_compiled_jacobian_is_the_derivative_of_the_residuals(name):
     frame = _Frame(layout, present, True)
     assert frame.compiled is not None
     _, H = frame.measure(X)
-    cols = list(range(layout.n)) + list(range(3 * layout.n, layout.size))
+    cols = list(range(layout.size))  # coordinates, rates (the gyroscopes and accelerometers), parameters
     fd = np.empty((frame.m, len(cols)))
     for j, c in enumerate(cols):
         e = np.zeros(layout.size)
         e[c] = 1e-6
         fd[:, j] = -(frame.measure(X + e)[0] - frame.measure(X - e)[0]) / 2e-6
     np.testing.assert_allclose(H[:, cols], fd, rtol=0, atol=2e-6 * max(1.0, float(np.max(np.abs(fd)))))
-    assert not np.any(H[:, layout.n : 3 * layout.n])  # markers, poses and goniometers read no rate
+    assert np.any(H[:, layout.n : 2 * layout.n]) and np.any(H[:, 2 * layout.n : 3 * layout.n])  # (rates read)
 
 
 def test_frames_the_kernel_does_not_take_use_the_array_path():
@@ -147,15 +160,17 @@ def test_frames_the_kernel_does_not_take_use_the_array_path():
     from kinefuse.model.joints import Joint
     from kinefuse.sensors.registry import build_model
 
-    # a gyroscope (a sensor that reads rates) beside a marker
-    spec = {"model": {"name": "gyro"},
+    # a magnetometer beside a marker
+    spec = {"model": {"name": "mag", "magnetic_field": [0.2, 0.0, -0.4]},
             "segments": [{"name": "a", "parent": "world", "joint": "ball", "offset": [0.0, 0.0, 1.0]}],
-            "sensors": [{"name": "g", "type": "gyro", "segment": "a", "noise": 0.01},
+            "sensors": [{"name": "g", "type": "magnetometer", "segment": "a", "noise": 0.01},
                         {"name": "m", "type": "marker", "segment": "a", "position": [0.1, 0.0, 0.0], "noise": 0.003}]}
-    imu = build_model(parse_spec(spec))
-    layout = build_layout(imu.body, imu.sensors, EstimationOptions(), None)
-    present = [(i, np.zeros(s.dim)) for i, s in enumerate(imu.sensors)]
-    assert {s.kind for s in imu.sensors} == {"gyro", "marker"} and _Frame(layout, present, True).compiled is None
+    mag = build_model(parse_spec(spec))
+    layout = build_layout(mag.body, mag.sensors, EstimationOptions(), None)
+    present = [(i, np.r_[0.2, 0.0, -0.4] if s.kind == "magnetometer" else np.zeros(s.dim))
+               for i, s in enumerate(mag.sensors)]
+    assert {s.kind for s in mag.sensors} == {"magnetometer", "marker"}
+    assert _Frame(layout, present, True).compiled is None
     assert _Frame(layout, present[1:], True).compiled is not None  # the marker alone is taken
     # a joint the plan leaves to Joint.jet (an axis that is not a unit vector), with markers
     seg = Segment("a", -1, Joint("hinge", ("angle",), axis=(0.0, 0.0, 2.0)), np.zeros(3), np.zeros(3), np.zeros(3),
@@ -164,7 +179,7 @@ def test_frames_the_kernel_does_not_take_use_the_array_path():
     sensors = _sensors(body, np.random.default_rng(1))
     layout = build_layout(body, sensors, EstimationOptions(), None)
     frame = _Frame(layout, [(i, np.zeros(s.dim)) for i, s in enumerate(sensors)], True)
-    assert {s.kind for s in sensors} <= {"marker", "orientation"} and frame.compiled is None
+    assert frame.compiled is None
 
 
 def test_a_non_finite_state_takes_the_array_path():
@@ -215,6 +230,26 @@ def test_the_filter_gives_the_same_estimates_both_ways_with_fused_orientations(m
                         "rotation_std": 0.05, "heading_std": 0.1, "noise": 0.01} for seg in spec["segments"]]
     model = load_model(spec)
     sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=4))
+    fast = estimate(model, sim.recording).output
+    assert compiled.frame_statics(fast.layout, tuple(range(len(model.sensors)))) is not None  # (the kernel's frames)
+    monkeypatch.setattr(compiled, "ENABLED", False)
+    ref = estimate(model, sim.recording).output
+    assert np.max(np.abs(fast.mean - ref.mean) / ref.std) < 1e-8
+    np.testing.assert_allclose(fast.std, ref.std, rtol=1e-8)
+    np.testing.assert_array_equal(fast.iterations, ref.iterations)
+
+
+def test_the_filter_gives_the_same_estimates_both_ways_with_inertial_sensors(monkeypatch):
+    """fullbody with an accelerometer and a gyroscope per segment instead of its markers (placements 2 cm and
+    rotations 0.05 rad from the prior, gyroscope biases; tests/test_imu_estimation.py's model), 1 s at 60 Hz: the
+    frames read rates, and the estimates are the same with the compiled frames and the array path."""
+    from kinefuse.api import estimate
+    from kinefuse.sim.simulate import SimOptions, simulate
+
+    from test_imu_estimation import fullbody_imus
+
+    model = fullbody_imus()
+    sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=5))
     fast = estimate(model, sim.recording).output
     assert compiled.frame_statics(fast.layout, tuple(range(len(model.sensors)))) is not None  # (the kernel's frames)
     monkeypatch.setattr(compiled, "ENABLED", False)

@@ -1,11 +1,13 @@
-"""Frames of marker, pose, fused-orientation and goniometer readings evaluated by one compiled function (numba): the
-forward kinematics of the body's joint plan, the readings' residuals and their Jacobian in state coordinates,
-whitened, in one loop nest.
+"""Frames of marker, pose, fused-orientation, gyroscope, accelerometer and goniometer readings evaluated by one
+compiled function (numba): the forward kinematics of the body's joint plan (with the velocities and accelerations
+where a sensor reads them), the readings' residuals and their Jacobian in state coordinates, whitened, in one
+loop nest.
 
 What it computes is what :meth:`.filter._Frame.measure` computes through :func:`..model.kinematics.forward`
-(``rates=False``, ``columns=True``), :func:`.assemble.stack` (the sensors' ``evaluate_many``) and the products
-with ``∂p/∂β`` and ``∂p/∂α``, for frames whose readings are all markers, pose sensors, fused IMU orientations or
-goniometers (an IK setup's coordinate tasks are goniometers): the same formulas, one segment, coordinate and
+(``columns=True``, with the rates where a sensor reads them), :func:`.assemble.stack` (the sensors'
+``evaluate_many``) and the products with ``∂p/∂β`` and ``∂p/∂α``, for frames whose readings are all markers,
+pose sensors, fused IMU orientations, gyroscopes, accelerometers or goniometers (an IK setup's coordinate tasks
+are goniometers): the same formulas, one segment, coordinate and
 reading at a time, instead of a few hundred small array operations, which were most of such a frame's time
 (``bench/profile_frame.py``). ``∂x/∂p`` has a few nonzero columns per reading (the offsets of its chain, its own
 placement), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T`` only, not formed as a dense product. The
@@ -15,7 +17,7 @@ results agree with the array path to rounding (the order of the floating-point o
 It takes the joints of :mod:`..model.jointplan` (hinges, Euler and custom joints with unit axes, ball, free and
 two-axis joints); the custom joints' functions are evaluated in Python first, as the plan does. The array path
 takes the rest: a body with a joint the plan leaves to :meth:`..model.joints.Joint.jet`, a frame with another
-kind of sensor (gyroscopes and accelerometers, which read rates; magnetometers), a non-finite state, and every
+kind of sensor (a magnetometer), a non-finite state, and every
 frame with ``KINEFUSE_COMPILED=0`` or without numba. numba is imported when a layout first has such a frame
 (:func:`prepare`, before the filter's timed loop), not with kinefuse; its machine code is cached next to this
 file (``cache=True``): the first run on a machine compiles the kernel (about 8 s), later runs load it (about
@@ -32,7 +34,9 @@ import numpy as np
 
 from ..model.jointplan import _values, plan_of
 from ..model.rotations import _HORNER_TABLE, _SERIES_ANGLE
+from ..sensors.accel import Accel
 from ..sensors.goniometer import Goniometer
+from ..sensors.gyro import Gyro
 from ..sensors.marker import Marker
 from ..sensors.orientation import Orientation
 from ..sensors.pose import Pose
@@ -56,15 +60,17 @@ def _get_kernel():
         except ImportError:  # numba is a dependency; kept for a broken install
             _kernel = False
             return _kernel
-        global _rodrigues, _three_rows  # (compiled first: numba resolves the kernel's calls when compiling it)
+        # (the helpers compiled first: numba resolves the kernel's calls to them when compiling it)
+        global _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet
         try:
-            rodrigues = numba.njit(cache=True, nogil=True, inline="always")(_rodrigues)
-            three_rows = numba.njit(cache=True, nogil=True, inline="always")(_three_rows)
+            helpers = [numba.njit(cache=True, nogil=True, inline="always")(f)
+                       for f in (_rodrigues, _three_rows, _cross_into, _accel_rotation, _jet)]
             kernel = numba.njit(cache=True, nogil=True)(_evaluate)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernel = False
             return _kernel
-        _rodrigues, _three_rows, _kernel = rodrigues, three_rows, kernel
+        _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet = helpers
+        _kernel = kernel
     return _kernel
 
 
@@ -102,19 +108,23 @@ class FramePlan:
 
     body: tuple  # the arrays of the body and its joint plan, in the kernel's argument order
     off_cols: np.ndarray  # (S*3,) index in p of each flattened joint offset, -1 where not estimated
-    kinds: tuple[_Kind, _Kind, _Kind]  # points, rotations, goniometers
+    kinds: tuple[_Kind, ...]  # points, rotations, goniometers, gyroscopes, accelerometers
     noise: np.ndarray  # (m,) the readings' noise stds, in row order
-    z: tuple[np.ndarray, np.ndarray, np.ndarray]  # the readings of each kind: (K, 3), (K, 4), (K, 1)
+    z: tuple[np.ndarray, ...]  # the readings of each kind: (K, 3), (K, 4), (K, 1), (K, 3), (K, 3)
+    rates: bool  # a sensor of the frame reads rates (the kinematics' velocities and accelerations are needed)
 
 
-#: the sensor types the kernel takes: per type, the kinds of its readings (0 points, 1 rotations, 2 goniometers),
-#: each with its parameters, the part of the reading and its first row among the sensor's rows
+#: the sensor types the kernel takes: per type, the kinds of its readings (0 points, 1 rotations, 2 goniometers,
+#: 3 gyroscopes, 4 accelerometers), each with its parameters, the part of the reading and its first row among the
+#: sensor's rows
 _TAKES = {Marker: ((0, slice(0, 3), slice(0, 3), 0),),
           Pose: ((0, slice(0, 3), slice(0, 3), 0), (1, slice(3, 6), slice(3, 7), 3)),
           Orientation: ((1, slice(0, 4), slice(0, 4), 0),),
-          Goniometer: ((2, slice(0, 2), slice(0, 1), 0),)}
-_WIDTH = (3, 4, 2)  # each kind's parameters
-_READ = (3, 4, 1)  # each kind's reading components
+          Goniometer: ((2, slice(0, 2), slice(0, 1), 0),),
+          Gyro: ((3, slice(0, 6), slice(0, 3), 0),),
+          Accel: ((4, slice(0, 9), slice(0, 3), 0),)}
+_WIDTH = (3, 4, 2, 6, 9)  # each kind's parameters
+_READ = (3, 4, 1, 3, 3)  # each kind's reading components
 
 
 def body_arrays(body) -> tuple | None:
@@ -148,7 +158,7 @@ def body_arrays(body) -> tuple | None:
             out = (c64(p.segs, np.int64), nslot, slot, c64(p.axis).reshape(-1, 3), c64(p.K).reshape(-1, 3, 3),
                    c64(p.K2).reshape(-1, 3, 3), c64(p.coord, np.int64), tail_of, c64(p.tail).reshape(-1, 3, 3),
                    c64(p.ex_segs, np.int64), c64(p.ex_index, np.int64).reshape(-1, 3), c64(p.ex_coord, np.int64),
-                   c64(p.ex_joint, np.int64), c64(p.ex_comp, np.int64), c64(_HORNER_TABLE[:3]),
+                   c64(p.ex_joint, np.int64), c64(p.ex_comp, np.int64), c64(_HORNER_TABLE),
                    float(_SERIES_ANGLE**2),
                    c64(p.tr_segs, np.int64), c64(p.tr_const).reshape(-1, 3), tr_row, c64(p.tr_coord, np.int64),
                    c64(p.tr_axis).reshape(-1, 3), free_segs, free_first, free_trans, is_free,
@@ -173,7 +183,7 @@ def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
     off_cols[np.asarray(params.offset_flat, dtype=np.int64)] = np.arange(len(params.offset_flat))
     own_of = {i: dict(zip(own.tolist(), pidx.tolist())) for i, own, pidx in params.sensor_slices}
     parts: list[dict[str, list]] = [{f: [] for f in ("key", "rows", "prior", "flat", "pidx", "cols", "at", "parts")}
-                                    for _ in range(3)]
+                                    for _ in range(5)]
     start = 0
     for j, i in enumerate(sensors):
         s = layout.sensors[i]
@@ -206,14 +216,14 @@ def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
     # (every array the kernel takes is writable: numba types a read-only array apart, and would compile the
     # kernel again for it)
     noise = np.concatenate([layout.sensors[i].noise for i in sensors]).astype(np.float64)
-    return arrays, off_cols, tuple(kinds), noise
+    return arrays, off_cols, tuple(kinds), noise, any(layout.sensors[i].reads_rates for i in sensors)
 
 
 def frame_plan(statics: tuple, present: list[tuple[int, np.ndarray]]) -> FramePlan:
     """The compiled evaluation's plan of a frame: its :func:`frame_statics` and readings ``present`` (sensor,
     reading), in the order of the sensors the statics were made for."""
-    arrays, off_cols, kinds, noise = statics
-    return FramePlan(arrays, off_cols, kinds, noise, tuple(k.readings(present) for k in kinds))
+    arrays, off_cols, kinds, noise, rates = statics
+    return FramePlan(arrays, off_cols, kinds, noise, tuple(k.readings(present) for k in kinds), rates)
 
 
 def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
@@ -231,20 +241,29 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
     offsets[L.params.offset_flat] = p_vec[: len(L.params.offset_flat)]
     if not math.isfinite(q.sum() + offsets.sum()):
         return None
-    (pts, rts, gns), (pz, rz, gz) = plan.kinds, plan.z
-    bp = plan_of(L.body)
-    f0, f1, _, _ = _values(bp.slope, bp.intercept, bp.nonlinear, q[bp.coord], q, False)
-    if len(bp.tr_coord):
-        tf0, tf1, _, _ = _values(bp.tr_slope, bp.tr_intercept, bp.tr_nonlinear, q[bp.tr_coord], q, False)
+    (pts, rts, gns, gys, acs), (pz, rz, gz, gyz, acz) = plan.kinds, plan.z
+    rates = plan.rates
+    if rates:
+        qd, qdd = np.array(X[n:2 * n]), np.array(X[2 * n:3 * n])
+        if not math.isfinite(qd.sum() + qdd.sum()):
+            return None
     else:
-        tf0 = tf1 = np.zeros(0)
+        qd = qdd = np.zeros(n)
+    bp = plan_of(L.body)
+    f = _values(bp.slope, bp.intercept, bp.nonlinear, q[bp.coord], q, rates)
+    tf = (_values(bp.tr_slope, bp.tr_intercept, bp.tr_nonlinear, q[bp.tr_coord], q, rates) if len(bp.tr_coord)
+          else (np.zeros(0),) * 4)
+    f0, f1, f2, f3 = (np.zeros(len(bp.coord)) if v is None else np.array(v, dtype=np.float64) for v in f)
+    tf0, tf1, tf2, tf3 = (np.zeros(len(bp.tr_coord)) if v is None else np.array(v, dtype=np.float64) for v in tf)
     TT = _param_map(L)
-    return _kernel(np.array(q, dtype=np.float64), offsets.reshape(-1, 3), np.array(f0, dtype=np.float64),
-                   np.array(f1, dtype=np.float64), np.array(tf0, dtype=np.float64), np.array(tf1, dtype=np.float64),
+    return _kernel(np.array(q, dtype=np.float64), qd, qdd, offsets.reshape(-1, 3), f0, f1, f2, f3, tf0, tf1, tf2,
+                   tf3, rates, np.array(L.body.gravity, dtype=np.float64),
                    *plan.body, plan.off_cols,
                    pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
                    rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, np.array(L.body.up, dtype=np.float64),
                    gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
+                   gys.key, gys.rows, gys.values(p_vec), gys.cols, gyz,
+                   acs.key, acs.rows, acs.values(p_vec), acs.cols, acz,
                    plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
 
 
@@ -268,19 +287,24 @@ def _param_map(layout) -> np.ndarray:
     return out
 
 
-def _evaluate(q, offsets, f0, f1, tf0, tf1,
+def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates, gravity,
               segs, nslot, slot, axis, K, K2, coord, tail_of, tail,
               ex_segs, ex_index, ex_coord, ex_joint, ex_comp, horner, series_s,
               tr_segs, tr_const, tr_row, tr_coord, tr_axis, free_segs, free_first, free_trans, is_free,
               parents, frame_R, ident, coord_segment, chain_coords, chain_segments,
               off_cols, mseg, mrow, mpos, own_cols, z, rseg, rrow, rrho, rown, rq, up,
-              gcoord, grow, gpar, gown_cols, gz, noise, TT, nbeta, N, with_params):
+              gcoord, grow, gpar, gown_cols, gz, ycoord_seg, yrow, ypar, yown, yz, aseg, arow, apar, aown, areading,
+              noise, TT, nbeta, N, with_params):
     """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
     :mod:`..model.jointplan`, :func:`..model.kinematics._assemble`, :meth:`..sensors.marker.Marker.evaluate_many`,
-    :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian` and
-    :meth:`..sensors.goniometer.Goniometer.evaluate_many`. Points (``mseg`` ...: markers and the positions of pose
-    sensors), rotations (``rseg`` ...: the orientations of pose sensors and fused IMU orientations) and
-    goniometers (``gcoord`` ...), each with its rows, parameters, their columns in ``p`` and its readings."""
+    :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian`,
+    :meth:`..sensors.goniometer.Goniometer.evaluate_many`, :meth:`..sensors.gyro.Gyro.jacobian` and
+    :meth:`..sensors.accel.Accel.jacobian`. Points (``mseg`` ...: markers and the positions of pose sensors),
+    rotations (``rseg`` ...: the orientations of pose sensors and fused IMU orientations), goniometers (``gcoord``
+    ...), gyroscopes (``ycoord_seg`` ...) and accelerometers (``aseg`` ...), each with its rows, parameters, their
+    columns in ``p`` and its readings. ``rates``: a sensor reads the rates (``qd``, ``qdd``; the functions' higher
+    derivatives ``f2``, ``f3``, ``tf2``, ``tf3``): the velocities, accelerations and the columns' time derivatives
+    are computed too."""
     n = q.shape[0]
     S = parents.shape[0]
     M = mseg.shape[0]
@@ -291,6 +315,22 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
     t = np.zeros((S, 3))  # each joint's translation (custom: joint frame; free: parent frame)
     Srows = np.zeros((n, 3))  # per coordinate, its joint-frame rotation axis
     Trows = np.zeros((n, 3))  # ... and translation axis
+    # with rates: the rows' time derivatives, each joint's S θ' and S θ'' + S' θ' (its frame) and its
+    # translation's rates
+    Sd = np.zeros((n, 3))
+    Sdd = np.zeros((n, 3))
+    Td = np.zeros((n, 3))
+    Tdd = np.zeros((n, 3))
+    wj = np.zeros((S, 3))
+    dwj = np.zeros((S, 3))
+    td = np.zeros((S, 3))
+    tdd = np.zeros((S, 3))
+    sv = np.empty(3)
+    wb = np.empty(3)
+    dwb = np.empty(3)
+    sdv = np.empty(3)
+    sddv = np.empty(3)
+    tmp3 = np.empty(3)
     E = np.empty((3, 3))
     Jc = np.empty((3, 3))
     row = np.empty(3)
@@ -299,6 +339,8 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         for a in range(3):
             for b in range(3):
                 Jc[a, b] = 1.0 if a == b else 0.0
+            wb[a] = 0.0
+            dwb[a] = 0.0
         for i in range(nslot[j]):
             g = slot[j, i]
             sn = math.sin(f0[g])
@@ -310,10 +352,27 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             c = coord[g]
             if i == 0:
                 for a in range(3):
-                    Srows[c, a] += f1[g] * axis[g, a]
+                    sv[a] = axis[g, a]
             else:
                 for a in range(3):
-                    Srows[c, a] += f1[g] * (Jc[a, 0] * axis[g, 0] + Jc[a, 1] * axis[g, 1] + Jc[a, 2] * axis[g, 2])
+                    sv[a] = Jc[a, 0] * axis[g, 0] + Jc[a, 1] * axis[g, 1] + Jc[a, 2] * axis[g, 2]
+            for a in range(3):
+                Srows[c, a] += f1[g] * sv[a]
+            if rates:  # ω_{<i} (wb) and α_{<i} (dwb) turn the axis: ṡ = ω_{<i} × s, s̈ = α_{<i} × s + ω_{<i} × ṡ
+                xd, xdd = qd[c], qdd[c]
+                phid = f1[g] * xd
+                phidd = f2[g] * xd * xd + f1[g] * xdd
+                _cross_into(wb, sv, sdv)
+                _cross_into(dwb, sv, sddv)
+                _cross_into(wb, sdv, tmp3)
+                for a in range(3):
+                    sddv[a] += tmp3[a]
+                for a in range(3):
+                    Sd[c, a] += f2[g] * xd * sv[a] + f1[g] * sdv[a]
+                    Sdd[c, a] += (f3[g] * xd * xd + f2[g] * xdd) * sv[a] + 2 * f2[g] * xd * sdv[a] + f1[g] * sddv[a]
+                for a in range(3):
+                    wb[a] += sv[a] * phid
+                    dwb[a] += sv[a] * phidd + sdv[a] * phid
             if i == 0:
                 for a in range(3):
                     for b in range(3):
@@ -335,10 +394,21 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         for a in range(3):
             for b in range(3):
                 J[k, a, b] = Jc[a, b]
+            wj[k, a] = wb[a]
+            dwj[k, a] = dwb[a]
     # the exponential-map joints: J = exp(r) = I + A [r]x + B [r]x², S = Jl(r) = I + B [r]x + C [r]x²
     Kr = np.empty((3, 3))
     Q = np.empty((3, 3))
     r = np.empty(3)
+    rd = np.empty(3)
+    rdd = np.empty(3)
+    K1 = np.empty((3, 3))
+    K2 = np.empty((3, 3))
+    Q1 = np.empty((3, 3))
+    Q2 = np.empty((3, 3))
+    J0 = np.empty((3, 3))
+    J1 = np.empty((3, 3))
+    J2 = np.empty((3, 3))
     for e in range(ex_segs.shape[0]):
         for a in range(3):
             ci = ex_index[e, a]
@@ -348,30 +418,72 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         for a in range(3):
             for b in range(3):
                 J[k, a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+        if rates:  # Jl(r(t)) and its two time derivatives (rotations.exp_left_jacobian_jet)
+            for a in range(3):
+                ci = ex_index[e, a]
+                rd[a] = qd[ci] if ci < n else 0.0
+                rdd[a] = qdd[ci] if ci < n else 0.0
+            _jet(r, rd, rdd, B, C, horner, series_s, Kr, Q, K1, K2, Q1, Q2, J0, J1, J2)
+            for a in range(3):
+                wj[k, a] = J0[a, 0] * rd[0] + J0[a, 1] * rd[1] + J0[a, 2] * rd[2]
+                dwj[k, a] = (J0[a, 0] * rdd[0] + J0[a, 1] * rdd[1] + J0[a, 2] * rdd[2]
+                             + J1[a, 0] * rd[0] + J1[a, 1] * rd[1] + J1[a, 2] * rd[2])
         for d in range(ex_coord.shape[0]):
             if ex_joint[d] == e:
                 cm = ex_comp[d]
                 for a in range(3):
                     Srows[ex_coord[d], a] = (1.0 if a == cm else 0.0) + B * Kr[a, cm] + C * Q[a, cm]
+                    if rates:
+                        Sd[ex_coord[d], a] = J1[a, cm]
+                        Sdd[ex_coord[d], a] = J2[a, cm]
     # translations: custom t = const + Σ f_i(θ) b_i (joint frame), free t = (tx, ty, tz) (parent frame)
     for i in range(tr_segs.shape[0]):
         for a in range(3):
             t[tr_segs[i], a] = tr_const[i, a]
     for d in range(tr_coord.shape[0]):
         k = tr_segs[tr_row[d]]
+        c = tr_coord[d]
         for a in range(3):
             t[k, a] += tf0[d] * tr_axis[d, a]
-            Trows[tr_coord[d], a] += tf1[d] * tr_axis[d, a]
+            Trows[c, a] += tf1[d] * tr_axis[d, a]
+        if rates:
+            xd, xdd = qd[c], qdd[c]
+            for a in range(3):
+                td[k, a] += tf1[d] * xd * tr_axis[d, a]
+                tdd[k, a] += (tf1[d] * xdd + tf2[d] * xd * xd) * tr_axis[d, a]
+                Td[c, a] += tf2[d] * xd * tr_axis[d, a]
+                Tdd[c, a] += (tf3[d] * xd * xd + tf2[d] * xdd) * tr_axis[d, a]
     for i in range(free_segs.shape[0]):
         cf = free_first[i]
         for a in range(3):
             t[free_segs[i], a] = q[cf + a]
             Trows[cf + a, a] = 1.0
+            if rates:
+                td[free_segs[i], a] = qd[cf + a]
+                tdd[free_segs[i], a] = qdd[cf + a]
     # the tree: R_k = R_l F_k J_k, R_P = R_l F_k, p_k = p_l + R_l o_k + R_T t_k (R_T: R_l for a free joint)
     R = np.empty((S, 3, 3))
     RP = np.empty((S, 3, 3))
     RL = np.empty((S, 3, 3))
     p = np.empty((S, 3))
+    w = np.zeros((S, 3))  # with rates: each segment's angular velocity, velocity, angular acceleration and
+    vel = np.zeros((S, 3))  # acceleration, and its parent's ω and α
+    dw = np.zeros((S, 3))
+    acc = np.zeros((S, 3))
+    WL = np.zeros((S, 3))
+    DWL = np.zeros((S, 3))
+    dvec = np.empty(3)
+    wl = np.empty(3)
+    dwl = np.empty(3)
+    wrel = np.empty(3)
+    dwrel = np.empty(3)
+    tdw = np.empty(3)
+    tddw = np.empty(3)
+    wl_d = np.empty(3)
+    wl_w = np.empty(3)
+    wl_td = np.empty(3)
+    dwl_d = np.empty(3)
+    wwd = np.empty(3)
     for k in range(S):
         l = parents[k]
         for a in range(3):
@@ -395,9 +507,47 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             else:
                 d_a += RP[k, a, 0] * t[k, 0] + RP[k, a, 1] * t[k, 1] + RP[k, a, 2] * t[k, 2]
             p[k, a] = d_a if l < 0 else p[l, a] + d_a
+            dvec[a] = d_a
+        if rates:  # ω, v, α, a down the tree (kinematics._assemble)
+            for a in range(3):
+                wl[a] = 0.0 if l < 0 else w[l, a]
+                dwl[a] = 0.0 if l < 0 else dw[l, a]
+                WL[k, a] = wl[a]
+                DWL[k, a] = dwl[a]
+            for a in range(3):
+                wrel[a] = RP[k, a, 0] * wj[k, 0] + RP[k, a, 1] * wj[k, 1] + RP[k, a, 2] * wj[k, 2]
+                dwrel[a] = RP[k, a, 0] * dwj[k, 0] + RP[k, a, 1] * dwj[k, 1] + RP[k, a, 2] * dwj[k, 2]
+                if is_free[k]:
+                    tdw[a] = RL[k, a, 0] * td[k, 0] + RL[k, a, 1] * td[k, 1] + RL[k, a, 2] * td[k, 2]
+                    tddw[a] = RL[k, a, 0] * tdd[k, 0] + RL[k, a, 1] * tdd[k, 1] + RL[k, a, 2] * tdd[k, 2]
+                else:
+                    tdw[a] = RP[k, a, 0] * td[k, 0] + RP[k, a, 1] * td[k, 1] + RP[k, a, 2] * td[k, 2]
+                    tddw[a] = RP[k, a, 0] * tdd[k, 0] + RP[k, a, 1] * tdd[k, 1] + RP[k, a, 2] * tdd[k, 2]
+            _cross_into(wl, dvec, wl_d)
+            _cross_into(wl, wrel, wl_w)
+            _cross_into(wl, tdw, wl_td)
+            _cross_into(dwl, dvec, dwl_d)
+            _cross_into(wl, wl_d, wwd)
+            for a in range(3):
+                w[k, a] = (0.0 if l < 0 else w[l, a]) + wrel[a]
+                vel[k, a] = (0.0 if l < 0 else vel[l, a]) + wl_d[a] + tdw[a]
+                dw[k, a] = (0.0 if l < 0 else dw[l, a]) + dwrel[a] + wl_w[a]
+                acc[k, a] = (0.0 if l < 0 else acc[l, a]) + (dwl_d[a] + wwd[a]) + 2 * wl_td[a] + tddw[a]
     # the columns: h_c = F_c S_c, u_c = F_c T_c, F_c the joint frame (the parent's for a free translation)
     h = np.empty((n, 3))
     u = np.empty((n, 3))
+    hd = np.zeros((n, 3))
+    hdd = np.zeros((n, 3))
+    ud = np.zeros((n, 3))
+    udd = np.zeros((n, 3))
+    f1v = np.empty(3)
+    f2v = np.empty(3)
+    wlc = np.empty(3)
+    dwlc = np.empty(3)
+    y0 = np.empty(3)
+    y1 = np.empty(3)
+    z0 = np.empty(3)
+    z1 = np.empty(3)
     for c in range(n):
         k = coord_segment[c]
         for a in range(3):
@@ -407,6 +557,29 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             else:
                 h[c, a] = RP[k, a, 0] * Srows[c, 0] + RP[k, a, 1] * Srows[c, 1] + RP[k, a, 2] * Srows[c, 2]
                 u[c, a] = RP[k, a, 0] * Trows[c, 0] + RP[k, a, 1] * Trows[c, 1] + RP[k, a, 2] * Trows[c, 2]
+        if rates:  # ḣ = ω_l × h + R S', ḧ = (α_l × + ω_l × ω_l ×) h + 2 ω_l × R S' + R S'' (and u with T)
+            F = RL[k] if free_trans[c] else RP[k]
+            for part in range(2):
+                X0 = h[c] if part == 0 else u[c]
+                D1 = Sd[c] if part == 0 else Td[c]
+                D2 = Sdd[c] if part == 0 else Tdd[c]
+                for a in range(3):
+                    f1v[a] = F[a, 0] * D1[0] + F[a, 1] * D1[1] + F[a, 2] * D1[2]
+                    f2v[a] = F[a, 0] * D2[0] + F[a, 1] * D2[1] + F[a, 2] * D2[2]
+                for a in range(3):
+                    wlc[a] = WL[k, a]
+                    dwlc[a] = DWL[k, a]
+                _cross_into(wlc, X0, y0)
+                _cross_into(wlc, f1v, y1)
+                _cross_into(dwlc, X0, z0)
+                _cross_into(wlc, y0, z1)
+                for a in range(3):
+                    if part == 0:
+                        hd[c, a] = y0[a] + f1v[a]
+                        hdd[c, a] = (z0[a] + z1[a]) + 2 * y1[a] + f2v[a]
+                    else:
+                        ud[c, a] = y0[a] + f1v[a]
+                        udd[c, a] = (z0[a] + z1[a]) + 2 * y1[a] + f2v[a]
     # the points: x = p_k + R_k s, r = (z − x) / σ; ∂x/∂θ_c = h_c × (x − p_c) + u_c on the chain of k;
     # ∂x/∂o_m = R_parent(m) on the chain; ∂x/∂s = R_k
     m_rows = noise.shape[0]
@@ -522,19 +695,19 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         # conj(q_pred) ⊗ q_meas, and its rotation vector
         aw, ax, ay, az = qp[0], -qp[1], -qp[2], -qp[3]
         bw, bx, by, bz = rq[i, 0], rq[i, 1], rq[i, 2], rq[i, 3]
-        w = aw * bw - ax * bx - ay * by - az * bz
+        qw = aw * bw - ax * bx - ay * by - az * bz
         vx = aw * bx + ax * bw + ay * bz - az * by
         vy = aw * by - ax * bz + ay * bw + az * bx
         vz = aw * bz + ax * by - ay * bx + az * bw
-        if w < 0:
-            w, vx, vy, vz = -w, -vx, -vy, -vz
+        if qw < 0:
+            qw, vx, vy, vz = -qw, -vx, -vy, -vz
         nv = math.sqrt(vx * vx + vy * vy + vz * vz)
         if nv > 1e-9:
-            f = 2 * math.atan2(nv, w) / nv
+            fq = 2 * math.atan2(nv, qw) / nv
         else:
-            ww = w if w > 0 else 1.0
-            f = 2 / ww * (1 - nv * nv / (3 * ww * ww))
-        rx, ry, rz = f * vx, f * vy, f * vz
+            ww = qw if qw > 0 else 1.0
+            fq = 2 / ww * (1 - nv * nv / (3 * ww * ww))
+        rx, ry, rz = fq * vx, fq * vy, fq * vz
         res[i0] = rx / noise[i0]
         res[i0 + 1] = ry / noise[i0 + 1]
         res[i0 + 2] = rz / noise[i0 + 2]
@@ -605,6 +778,173 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             H[j, c0 + jj] = acc0[jj]
         for jj in range(nbeta, width):
             Ha[j, jj - nbeta] = acc0[jj]
+    # the gyroscopes: reading y + bias, y = M ω_k with M = R_sᵀ R_kᵀ (R_s = exp(ρ)); ∂/∂θ_c = M ḣ_c and
+    # ∂/∂θ'_c = M h_c on the chain; ∂/∂ρ = [y]x Jr(ρ), ∂/∂bias = I
+    Mk = np.empty((3, 3))
+    Rs = np.empty((3, 3))
+    yv = np.empty(3)
+    for i in range(ycoord_seg.shape[0]):
+        k = ycoord_seg[i]
+        i0 = yrow[i]
+        for a in range(3):
+            r[a] = ypar[i, a]
+        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
+        for a in range(3):
+            for b in range(3):
+                Rs[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+                Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]
+        for a in range(3):  # M = R_sᵀ R_kᵀ
+            for b in range(3):
+                Mk[a, b] = Rs[0, a] * R[k, b, 0] + Rs[1, a] * R[k, b, 1] + Rs[2, a] * R[k, b, 2]
+        for a in range(3):
+            yv[a] = Mk[a, 0] * w[k, 0] + Mk[a, 1] * w[k, 1] + Mk[a, 2] * w[k, 2]
+            res[i0 + a] = (yz[i, a] - (yv[a] + ypar[i, 3 + a])) / noise[i0 + a]
+        for c in range(n):
+            if not chain_coords[k, c]:
+                continue
+            for a in range(3):
+                inv = 1.0 / noise[i0 + a]
+                H[i0 + a, c] = (Mk[a, 0] * hd[c, 0] + Mk[a, 1] * hd[c, 1] + Mk[a, 2] * hd[c, 2]) * inv
+                H[i0 + a, n + c] = (Mk[a, 0] * h[c, 0] + Mk[a, 1] * h[c, 1] + Mk[a, 2] * h[c, 2]) * inv
+        if not with_params:
+            continue
+        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -yv[2], yv[1]  # [y]x
+        Kr[1, 0], Kr[1, 1], Kr[1, 2] = yv[2], 0.0, -yv[0]
+        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -yv[1], yv[0], 0.0
+        ne = 0
+        for o in range(6):
+            col = yown[i, o]
+            if col < 0:
+                continue
+            ecol[ne] = col
+            for a in range(3):
+                if o < 3:
+                    val = Kr[a, 0] * Jr[0, o] + Kr[a, 1] * Jr[1, o] + Kr[a, 2] * Jr[2, o]
+                else:
+                    val = 1.0 if a == o - 3 else 0.0
+                evals[a, ne] = val * (1.0 / noise[i0 + a])
+            ne += 1
+        if ne:
+            _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
+    # the accelerometers: reading M (ẍ − g) + bias, x = p_k + R_k s (kinematics.point and point_jacobian,
+    # sensors.accel.Accel.jacobian)
+    xdv = np.empty(3)
+    xddv = np.empty(3)
+    dk = np.empty(3)
+    fv = np.empty(3)
+    Ok = np.empty((3, 3))
+    Jv = np.empty(3)
+    Jdv = np.empty(3)
+    Jddv = np.empty(3)
+    reld = np.empty(3)
+    reldd = np.empty(3)
+    hc = np.empty(3)
+    hdc = np.empty(3)
+    hddc = np.empty(3)
+    for i in range(aseg.shape[0]):
+        k = aseg[i]
+        i0 = arow[i]
+        for a in range(3):
+            dk[a] = R[k, a, 0] * apar[i, 0] + R[k, a, 1] * apar[i, 1] + R[k, a, 2] * apar[i, 2]
+        for a in range(3):
+            x[a] = p[k, a] + dk[a]
+            wlc[a] = w[k, a]
+            dwlc[a] = dw[k, a]
+        _cross_into(wlc, dk, y0)  # ω × d
+        _cross_into(dwlc, dk, z0)  # α × d
+        _cross_into(wlc, y0, z1)  # ω × (ω × d)
+        for a in range(3):
+            xdv[a] = vel[k, a] + y0[a]
+            xddv[a] = acc[k, a] + z0[a] + z1[a]
+            fv[a] = xddv[a] - gravity[a]
+        for a in range(3):
+            r[a] = apar[i, 3 + a]
+        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
+        for a in range(3):
+            for b in range(3):
+                Rs[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+                Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]
+        for a in range(3):
+            for b in range(3):
+                Mk[a, b] = Rs[0, a] * R[k, b, 0] + Rs[1, a] * R[k, b, 1] + Rs[2, a] * R[k, b, 2]
+        for a in range(3):
+            yv[a] = Mk[a, 0] * fv[0] + Mk[a, 1] * fv[1] + Mk[a, 2] * fv[2]
+            res[i0 + a] = (areading[i, a] - (yv[a] + apar[i, 6 + a])) / noise[i0 + a]
+        for c in range(n):
+            if not chain_coords[k, c]:
+                continue
+            kc = coord_segment[c]
+            for a in range(3):
+                rel[a] = x[a] - p[kc, a]
+                reld[a] = xdv[a] - vel[kc, a]
+                reldd[a] = xddv[a] - acc[kc, a]
+                hc[a] = h[c, a]
+                hdc[a] = hd[c, a]
+                hddc[a] = hdd[c, a]
+            # J = h × rel + u, J' = ḣ × rel + h × rel' + u', J'' = ḧ × rel + 2 ḣ × rel' + h × rel'' + u''
+            _cross_into(hc, rel, Jv)
+            _cross_into(hdc, rel, Jdv)
+            _cross_into(hc, reld, tmp3)
+            for a in range(3):
+                Jv[a] += u[c, a]
+                Jdv[a] += tmp3[a] + ud[c, a]
+            _cross_into(hddc, rel, Jddv)
+            _cross_into(hdc, reld, tmp3)
+            _cross_into(hc, reldd, sv)
+            for a in range(3):
+                Jddv[a] += 2 * tmp3[a] + sv[a] + udd[c, a]
+            _cross_into(hc, fv, tmp3)  # ∂(M f)/∂θ_c = M (J'' − h × f): R_kᵀ turns with θ_c too
+            for a in range(3):
+                Jddv[a] -= tmp3[a]
+            for a in range(3):
+                inv = 1.0 / noise[i0 + a]
+                H[i0 + a, c] = (Mk[a, 0] * Jddv[0] + Mk[a, 1] * Jddv[1] + Mk[a, 2] * Jddv[2]) * inv
+                H[i0 + a, n + c] = 2 * (Mk[a, 0] * Jdv[0] + Mk[a, 1] * Jdv[1] + Mk[a, 2] * Jdv[2]) * inv
+                H[i0 + a, 2 * n + c] = (Mk[a, 0] * Jv[0] + Mk[a, 1] * Jv[1] + Mk[a, 2] * Jv[2]) * inv
+        if not with_params:
+            continue
+        ne = 0
+        # the offsets on the chain: M ([α_l]x + [ω_l]x²) R_l (zero for a root)
+        for m in range(S):
+            if not chain_segments[k, m]:
+                continue
+            l = parents[m]
+            if l < 0:
+                continue
+            _accel_rotation(w[l], dw[l], R[l], Kr, Ok)
+            for b in range(3):
+                col = off_cols[3 * m + b]
+                if col < 0:
+                    continue
+                ecol[ne] = col
+                for a in range(3):
+                    evals[a, ne] = ((Mk[a, 0] * Ok[0, b] + Mk[a, 1] * Ok[1, b] + Mk[a, 2] * Ok[2, b])
+                                    * (1.0 / noise[i0 + a]))
+                ne += 1
+        # its own: the position M ([α_k]x + [ω_k]x²) R_k, the rotation [M f]x Jr(ρ), the bias I
+        _accel_rotation(w[k], dw[k], R[k], Kr, Ok)
+        for a in range(3):
+            for b in range(3):
+                Q[a, b] = Mk[a, 0] * Ok[0, b] + Mk[a, 1] * Ok[1, b] + Mk[a, 2] * Ok[2, b]
+        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -yv[2], yv[1]
+        Kr[1, 0], Kr[1, 1], Kr[1, 2] = yv[2], 0.0, -yv[0]
+        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -yv[1], yv[0], 0.0
+        for o in range(9):
+            col = aown[i, o]
+            if col < 0:
+                continue
+            ecol[ne] = col
+            for a in range(3):
+                if o < 3:
+                    val = Q[a, o]
+                elif o < 6:
+                    val = Kr[a, 0] * Jr[0, o - 3] + Kr[a, 1] * Jr[1, o - 3] + Kr[a, 2] * Jr[2, o - 3]
+                else:
+                    val = 1.0 if a == o - 6 else 0.0
+                evals[a, ne] = val * (1.0 / noise[i0 + a])
+            ne += 1
+        if ne:
+            _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
     return res, H, Ha
 
 
@@ -661,3 +1001,82 @@ def _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2):
         Ha[i0, j - nbeta] = acc0[j]
         Ha[i0 + 1, j - nbeta] = acc1[j]
         Ha[i0 + 2, j - nbeta] = acc2[j]
+
+
+def _cross_into(a, b, out):
+    """``out = a × b`` (3-vectors)."""
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+
+
+def _accel_rotation(wv, dwv, Rm, Kw, out):
+    """``out = ([α]x + [ω]x²) R`` for ``α = dwv``, ``ω = wv`` (``Kw`` scratch)."""
+    Kw[0, 0], Kw[0, 1], Kw[0, 2] = 0.0, -wv[2], wv[1]
+    Kw[1, 0], Kw[1, 1], Kw[1, 2] = wv[2], 0.0, -wv[0]
+    Kw[2, 0], Kw[2, 1], Kw[2, 2] = -wv[1], wv[0], 0.0
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = Kw[a, 0] * Kw[0, b] + Kw[a, 1] * Kw[1, b] + Kw[a, 2] * Kw[2, b]
+    out[0, 1] -= dwv[2]
+    out[0, 2] += dwv[1]
+    out[1, 0] += dwv[2]
+    out[1, 2] -= dwv[0]
+    out[2, 0] -= dwv[1]
+    out[2, 1] += dwv[0]
+    for a in range(3):
+        r0 = out[a, 0] * Rm[0, 0] + out[a, 1] * Rm[1, 0] + out[a, 2] * Rm[2, 0]
+        r1 = out[a, 0] * Rm[0, 1] + out[a, 1] * Rm[1, 1] + out[a, 2] * Rm[2, 1]
+        r2 = out[a, 0] * Rm[0, 2] + out[a, 1] * Rm[1, 2] + out[a, 2] * Rm[2, 2]
+        out[a, 0], out[a, 1], out[a, 2] = r0, r1, r2
+
+
+def _jet(r, rd, rdd, B0, C0, horner, series_s, K0, Q0, K1, K2, Q1, Q2, J0, J1, J2):
+    """``Jl(r)`` and its two time derivatives along ``r(t)`` (``rotations._left_jacobian_jet``), with ``B0``,
+    ``C0``, ``K0 = [r]x`` and ``Q0 = [r]x²`` given (:func:`_rodrigues`); the s-derivatives of B and C from the
+    Horner rows 4, 5 (first) and 7, 8 (second) of ``horner``, or their closed forms beyond ``series_s``."""
+    ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    s1 = 2 * (r[0] * rd[0] + r[1] * rd[1] + r[2] * rd[2])
+    s2 = 2 * ((rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2]) + (r[0] * rdd[0] + r[1] * rdd[1] + r[2] * rdd[2]))
+    if ss < series_s:
+        Bs = 0.0
+        Cs = 0.0
+        Bss = 0.0
+        Css = 0.0
+        for col in range(horner.shape[1]):
+            Bs = Bs * ss + horner[4, col]
+            Cs = Cs * ss + horner[5, col]
+            Bss = Bss * ss + horner[7, col]
+            Css = Css * ss + horner[8, col]
+    else:
+        t = math.sqrt(ss)
+        sn, cs = math.sin(t), math.cos(t)
+        b1 = sn / t**2 - 2 * (1 - cs) / t**3
+        c1 = (1 - cs) / t**3 - 3 * (t - sn) / t**4
+        b2 = cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4
+        c2 = sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5
+        Bs, Cs = b1 / (2 * t), c1 / (2 * t)
+        Bss, Css = (b2 - b1 / t) / (4 * t**2), (c2 - c1 / t) / (4 * t**2)
+    B1, C1 = Bs * s1, Cs * s1
+    B2, C2 = Bss * s1**2 + Bs * s2, Css * s1**2 + Cs * s2
+    K1[0, 0], K1[0, 1], K1[0, 2] = 0.0, -rd[2], rd[1]
+    K1[1, 0], K1[1, 1], K1[1, 2] = rd[2], 0.0, -rd[0]
+    K1[2, 0], K1[2, 1], K1[2, 2] = -rd[1], rd[0], 0.0
+    K2[0, 0], K2[0, 1], K2[0, 2] = 0.0, -rdd[2], rdd[1]
+    K2[1, 0], K2[1, 1], K2[1, 2] = rdd[2], 0.0, -rdd[0]
+    K2[2, 0], K2[2, 1], K2[2, 2] = -rdd[1], rdd[0], 0.0
+    for a in range(3):
+        for b in range(3):
+            k10 = K1[a, 0] * K0[0, b] + K1[a, 1] * K0[1, b] + K1[a, 2] * K0[2, b]
+            k01 = K0[a, 0] * K1[0, b] + K0[a, 1] * K1[1, b] + K0[a, 2] * K1[2, b]
+            Q1[a, b] = k10 + k01
+            k20 = K2[a, 0] * K0[0, b] + K2[a, 1] * K0[1, b] + K2[a, 2] * K0[2, b]
+            k11 = K1[a, 0] * K1[0, b] + K1[a, 1] * K1[1, b] + K1[a, 2] * K1[2, b]
+            k02 = K0[a, 0] * K2[0, b] + K0[a, 1] * K2[1, b] + K0[a, 2] * K2[2, b]
+            Q2[a, b] = k20 + 2 * k11 + k02
+    for a in range(3):
+        for b in range(3):
+            J0[a, b] = (1.0 if a == b else 0.0) + B0 * K0[a, b] + C0 * Q0[a, b]
+            J1[a, b] = B1 * K0[a, b] + B0 * K1[a, b] + C1 * Q0[a, b] + C0 * Q1[a, b]
+            J2[a, b] = (B2 * K0[a, b] + 2 * B1 * K1[a, b] + B0 * K2[a, b]
+                        + C2 * Q0[a, b] + 2 * C1 * Q1[a, b] + C0 * Q2[a, b])
