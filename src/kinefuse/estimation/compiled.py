@@ -46,6 +46,7 @@ from ..sensors.pose import Pose
 ENABLED = os.environ.get("KINEFUSE_COMPILED", "1") != "0"
 
 _kernel = None  # the compiled function, once built; False when numba is not there
+_inertial_kernel = None  # the gyroscopes' and accelerometers' rows (:func:`_inertial`), compiled apart
 
 
 def _get_kernel():
@@ -53,7 +54,7 @@ def _get_kernel():
     numba has nowhere to cache machine code (neither this package's folder nor the user's cache directory is
     writable: ``NUMBA_CACHE_DIR`` names one), since compiling it in every process would cost more than the
     array path saves on most trials."""
-    global _kernel
+    global _kernel, _inertial_kernel
     if _kernel is None:
         try:
             import numba
@@ -63,14 +64,16 @@ def _get_kernel():
         # (the helpers compiled first: numba resolves the kernel's calls to them when compiling it)
         global _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet
         try:
-            helpers = [numba.njit(cache=True, nogil=True, inline="always")(f)
-                       for f in (_rodrigues, _three_rows, _cross_into, _accel_rotation, _jet)]
+            three_rows = numba.njit(cache=True, nogil=True, inline="always")(_three_rows)  # (vectorised: inlined)
+            helpers = [three_rows] + [numba.njit(cache=True, nogil=True)(f)
+                                      for f in (_rodrigues, _cross_into, _accel_rotation, _jet)]
             kernel = numba.njit(cache=True, nogil=True)(_evaluate)
+            inertial = numba.njit(cache=True, nogil=True)(_inertial)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernel = False
             return _kernel
-        _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet = helpers
-        _kernel = kernel
+        _three_rows, _rodrigues, _cross_into, _accel_rotation, _jet = helpers
+        _kernel, _inertial_kernel = kernel, inertial
     return _kernel
 
 
@@ -125,6 +128,13 @@ _TAKES = {Marker: ((0, slice(0, 3), slice(0, 3), 0),),
           Accel: ((4, slice(0, 9), slice(0, 3), 0),)}
 _WIDTH = (3, 4, 2, 6, 9)  # each kind's parameters
 _READ = (3, 4, 1, 3, 3)  # each kind's reading components
+
+
+#: the names of :func:`body_arrays`' items, in the kernel's argument order
+_BODY_ARGS = ("segs", "nslot", "slot", "axis", "K", "K2", "coord", "tail_of", "tail", "ex_segs", "ex_index",
+              "ex_coord", "ex_joint", "ex_comp", "horner", "series_s", "tr_segs", "tr_const", "tr_row", "tr_coord",
+              "tr_axis", "free_segs", "free_first", "free_trans", "is_free", "parents", "frame_R", "ident",
+              "coord_segment", "chain_coords", "chain_segments")
 
 
 def body_arrays(body) -> tuple | None:
@@ -256,15 +266,22 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
     f0, f1, f2, f3 = (np.zeros(len(bp.coord)) if v is None else np.array(v, dtype=np.float64) for v in f)
     tf0, tf1, tf2, tf3 = (np.zeros(len(bp.tr_coord)) if v is None else np.array(v, dtype=np.float64) for v in tf)
     TT = _param_map(L)
-    return _kernel(np.array(q, dtype=np.float64), qd, qdd, offsets.reshape(-1, 3), f0, f1, f2, f3, tf0, tf1, tf2,
-                   tf3, rates, np.array(L.body.gravity, dtype=np.float64),
-                   *plan.body, plan.off_cols,
-                   pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
-                   rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, np.array(L.body.up, dtype=np.float64),
-                   gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
-                   gys.key, gys.rows, gys.values(p_vec), gys.cols, gyz,
-                   acs.key, acs.rows, acs.values(p_vec), acs.cols, acz,
-                   plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
+    out = _kernel(np.array(q, dtype=np.float64), qd, qdd, offsets.reshape(-1, 3), f0, f1, f2, f3, tf0, tf1, tf2,
+                  tf3, rates, *plan.body, plan.off_cols,
+                  pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
+                  rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, np.array(L.body.up, dtype=np.float64),
+                  gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
+                  plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
+    res, H, Ha = out[:3]
+    if gys.key.size or acs.key.size:  # (compiled apart: frames without inertial sensors do not wait for it)
+        b = dict(zip(_BODY_ARGS, plan.body))
+        _inertial_kernel(res, H, Ha, *out[3:], b["chain_coords"], b["chain_segments"], b["coord_segment"],
+                         b["parents"], plan.off_cols, b["horner"], b["series_s"],
+                         np.array(L.body.gravity, dtype=np.float64),
+                         gys.key, gys.rows, gys.values(p_vec), gys.cols, gyz,
+                         acs.key, acs.rows, acs.values(p_vec), acs.cols, acz,
+                         plan.noise, TT, L.nparams, bool(with_params and L.nparams))
+    return res, H, Ha
 
 
 def prepare(layout) -> None:
@@ -287,14 +304,13 @@ def _param_map(layout) -> np.ndarray:
     return out
 
 
-def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates, gravity,
+def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
               segs, nslot, slot, axis, K, K2, coord, tail_of, tail,
               ex_segs, ex_index, ex_coord, ex_joint, ex_comp, horner, series_s,
               tr_segs, tr_const, tr_row, tr_coord, tr_axis, free_segs, free_first, free_trans, is_free,
               parents, frame_R, ident, coord_segment, chain_coords, chain_segments,
               off_cols, mseg, mrow, mpos, own_cols, z, rseg, rrow, rrho, rown, rq, up,
-              gcoord, grow, gpar, gown_cols, gz, ycoord_seg, yrow, ypar, yown, yz, aseg, arow, apar, aown, areading,
-              noise, TT, nbeta, N, with_params):
+              gcoord, grow, gpar, gown_cols, gz, noise, TT, nbeta, N, with_params):
     """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
     :mod:`..model.jointplan`, :func:`..model.kinematics._assemble`, :meth:`..sensors.marker.Marker.evaluate_many`,
     :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian`,
@@ -778,6 +794,168 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates, gr
             H[j, c0 + jj] = acc0[jj]
         for jj in range(nbeta, width):
             Ha[j, jj - nbeta] = acc0[jj]
+    return res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc
+
+
+def _rodrigues(r, horner, series_s, Kr, Q):
+    """The Rodrigues coefficients ``A, B, C`` of ``|r|²`` (:func:`..model.rotations._abc_scalar`: the series
+    below ``series_s``, the closed forms beyond), with ``Kr = [r]x`` and ``Q = [r]x²`` filled in."""
+    ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    if ss < series_s:
+        A = 0.0
+        B = 0.0
+        C = 0.0
+        for col in range(horner.shape[1]):
+            A = A * ss + horner[0, col]
+            B = B * ss + horner[1, col]
+            C = C * ss + horner[2, col]
+    else:
+        th = math.sqrt(ss)
+        st, ct = math.sin(th), math.cos(th)
+        A = st / th
+        B = (1 - ct) / th**2
+        C = (th - st) / th**3
+    Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
+    Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
+    Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
+    for a in range(3):
+        for b in range(3):
+            Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
+    return A, B, C
+
+
+def _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2):
+    """Rows ``i0 .. i0 + 2`` of ``H``'s parameter columns (from ``c0``) and of ``H_α``: ``∂r/∂p [T | T_α]`` for a
+    reading whose ``∂r/∂p`` has the ``ne`` nonzero columns ``ecol`` with the values ``evals`` (3 x ne). Summed
+    into the local rows ``acc*`` first (inlined: which the compiler vectorises; sums into ``H`` itself it cannot,
+    not knowing that ``H`` and ``T`` are apart: 0.21 against 0.065 ms per gait2354 evaluation)."""
+    width = TT.shape[1]
+    for j in range(width):
+        acc0[j] = 0.0
+        acc1[j] = 0.0
+        acc2[j] = 0.0
+    for e in range(ne):
+        trow = TT[ecol[e]]
+        v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
+        for j in range(width):
+            t_j = trow[j]
+            acc0[j] += v0 * t_j
+            acc1[j] += v1 * t_j
+            acc2[j] += v2 * t_j
+    for j in range(nbeta):
+        H[i0, c0 + j] = acc0[j]
+        H[i0 + 1, c0 + j] = acc1[j]
+        H[i0 + 2, c0 + j] = acc2[j]
+    for j in range(nbeta, width):
+        Ha[i0, j - nbeta] = acc0[j]
+        Ha[i0 + 1, j - nbeta] = acc1[j]
+        Ha[i0 + 2, j - nbeta] = acc2[j]
+
+
+def _cross_into(a, b, out):
+    """``out = a × b`` (3-vectors)."""
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+
+
+def _accel_rotation(wv, dwv, Rm, Kw, out):
+    """``out = ([α]x + [ω]x²) R`` for ``α = dwv``, ``ω = wv`` (``Kw`` scratch)."""
+    Kw[0, 0], Kw[0, 1], Kw[0, 2] = 0.0, -wv[2], wv[1]
+    Kw[1, 0], Kw[1, 1], Kw[1, 2] = wv[2], 0.0, -wv[0]
+    Kw[2, 0], Kw[2, 1], Kw[2, 2] = -wv[1], wv[0], 0.0
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = Kw[a, 0] * Kw[0, b] + Kw[a, 1] * Kw[1, b] + Kw[a, 2] * Kw[2, b]
+    out[0, 1] -= dwv[2]
+    out[0, 2] += dwv[1]
+    out[1, 0] += dwv[2]
+    out[1, 2] -= dwv[0]
+    out[2, 0] -= dwv[1]
+    out[2, 1] += dwv[0]
+    for a in range(3):
+        r0 = out[a, 0] * Rm[0, 0] + out[a, 1] * Rm[1, 0] + out[a, 2] * Rm[2, 0]
+        r1 = out[a, 0] * Rm[0, 1] + out[a, 1] * Rm[1, 1] + out[a, 2] * Rm[2, 1]
+        r2 = out[a, 0] * Rm[0, 2] + out[a, 1] * Rm[1, 2] + out[a, 2] * Rm[2, 2]
+        out[a, 0], out[a, 1], out[a, 2] = r0, r1, r2
+
+
+def _jet(r, rd, rdd, B0, C0, horner, series_s, K0, Q0, K1, K2, Q1, Q2, J0, J1, J2):
+    """``Jl(r)`` and its two time derivatives along ``r(t)`` (``rotations._left_jacobian_jet``), with ``B0``,
+    ``C0``, ``K0 = [r]x`` and ``Q0 = [r]x²`` given (:func:`_rodrigues`); the s-derivatives of B and C from the
+    Horner rows 4, 5 (first) and 7, 8 (second) of ``horner``, or their closed forms beyond ``series_s``."""
+    ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    s1 = 2 * (r[0] * rd[0] + r[1] * rd[1] + r[2] * rd[2])
+    s2 = 2 * ((rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2]) + (r[0] * rdd[0] + r[1] * rdd[1] + r[2] * rdd[2]))
+    if ss < series_s:
+        Bs = 0.0
+        Cs = 0.0
+        Bss = 0.0
+        Css = 0.0
+        for col in range(horner.shape[1]):
+            Bs = Bs * ss + horner[4, col]
+            Cs = Cs * ss + horner[5, col]
+            Bss = Bss * ss + horner[7, col]
+            Css = Css * ss + horner[8, col]
+    else:
+        t = math.sqrt(ss)
+        sn, cs = math.sin(t), math.cos(t)
+        b1 = sn / t**2 - 2 * (1 - cs) / t**3
+        c1 = (1 - cs) / t**3 - 3 * (t - sn) / t**4
+        b2 = cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4
+        c2 = sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5
+        Bs, Cs = b1 / (2 * t), c1 / (2 * t)
+        Bss, Css = (b2 - b1 / t) / (4 * t**2), (c2 - c1 / t) / (4 * t**2)
+    B1, C1 = Bs * s1, Cs * s1
+    B2, C2 = Bss * s1**2 + Bs * s2, Css * s1**2 + Cs * s2
+    K1[0, 0], K1[0, 1], K1[0, 2] = 0.0, -rd[2], rd[1]
+    K1[1, 0], K1[1, 1], K1[1, 2] = rd[2], 0.0, -rd[0]
+    K1[2, 0], K1[2, 1], K1[2, 2] = -rd[1], rd[0], 0.0
+    K2[0, 0], K2[0, 1], K2[0, 2] = 0.0, -rdd[2], rdd[1]
+    K2[1, 0], K2[1, 1], K2[1, 2] = rdd[2], 0.0, -rdd[0]
+    K2[2, 0], K2[2, 1], K2[2, 2] = -rdd[1], rdd[0], 0.0
+    for a in range(3):
+        for b in range(3):
+            k10 = K1[a, 0] * K0[0, b] + K1[a, 1] * K0[1, b] + K1[a, 2] * K0[2, b]
+            k01 = K0[a, 0] * K1[0, b] + K0[a, 1] * K1[1, b] + K0[a, 2] * K1[2, b]
+            Q1[a, b] = k10 + k01
+            k20 = K2[a, 0] * K0[0, b] + K2[a, 1] * K0[1, b] + K2[a, 2] * K0[2, b]
+            k11 = K1[a, 0] * K1[0, b] + K1[a, 1] * K1[1, b] + K1[a, 2] * K1[2, b]
+            k02 = K0[a, 0] * K2[0, b] + K0[a, 1] * K2[1, b] + K0[a, 2] * K2[2, b]
+            Q2[a, b] = k20 + 2 * k11 + k02
+    for a in range(3):
+        for b in range(3):
+            J0[a, b] = (1.0 if a == b else 0.0) + B0 * K0[a, b] + C0 * Q0[a, b]
+            J1[a, b] = B1 * K0[a, b] + B0 * K1[a, b] + C1 * Q0[a, b] + C0 * Q1[a, b]
+            J2[a, b] = (B2 * K0[a, b] + 2 * B1 * K1[a, b] + B0 * K2[a, b]
+                        + C2 * Q0[a, b] + 2 * C1 * Q1[a, b] + C0 * Q2[a, b])
+
+
+def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_coords, chain_segments, coord_segment,
+              parents, off_cols, horner, series_s, gravity, ycoord_seg, yrow, ypar, yown, yz,
+              aseg, arow, apar, aown, areading, noise, TT, nbeta, with_params):
+    """The rows of a frame's gyroscopes and accelerometers, into ``res``, ``H`` and ``H_α`` (from the kinematics
+    :func:`_evaluate` returns, with the rates): compiled apart, so that frames without them do not wait for it."""
+    n = h.shape[0]
+    S = parents.shape[0]
+    c0 = 3 * n
+    r = np.empty(3)
+    Kr = np.empty((3, 3))
+    Q = np.empty((3, 3))
+    Jr = np.empty((3, 3))
+    x = np.empty(3)
+    rel = np.empty(3)
+    sv = np.empty(3)
+    tmp3 = np.empty(3)
+    wlc = np.empty(3)
+    dwlc = np.empty(3)
+    y0 = np.empty(3)
+    z0 = np.empty(3)
+    z1 = np.empty(3)
+    ecol = np.empty(3 * S + 9, dtype=np.int64)
+    evals = np.empty((3, 3 * S + 9))
+    width = TT.shape[1]
+    acc0, acc1, acc2 = np.empty(width), np.empty(width), np.empty(width)
     # the gyroscopes: reading y + bias, y = M ω_k with M = R_sᵀ R_kᵀ (R_s = exp(ρ)); ∂/∂θ_c = M ḣ_c and
     # ∂/∂θ'_c = M h_c on the chain; ∂/∂ρ = [y]x Jr(ρ), ∂/∂bias = I
     Mk = np.empty((3, 3))
@@ -945,138 +1123,3 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates, gr
             ne += 1
         if ne:
             _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
-    return res, H, Ha
-
-
-def _rodrigues(r, horner, series_s, Kr, Q):
-    """The Rodrigues coefficients ``A, B, C`` of ``|r|²`` (:func:`..model.rotations._abc_scalar`: the series
-    below ``series_s``, the closed forms beyond), with ``Kr = [r]x`` and ``Q = [r]x²`` filled in."""
-    ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-    if ss < series_s:
-        A = 0.0
-        B = 0.0
-        C = 0.0
-        for col in range(horner.shape[1]):
-            A = A * ss + horner[0, col]
-            B = B * ss + horner[1, col]
-            C = C * ss + horner[2, col]
-    else:
-        th = math.sqrt(ss)
-        st, ct = math.sin(th), math.cos(th)
-        A = st / th
-        B = (1 - ct) / th**2
-        C = (th - st) / th**3
-    Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -r[2], r[1]
-    Kr[1, 0], Kr[1, 1], Kr[1, 2] = r[2], 0.0, -r[0]
-    Kr[2, 0], Kr[2, 1], Kr[2, 2] = -r[1], r[0], 0.0
-    for a in range(3):
-        for b in range(3):
-            Q[a, b] = Kr[a, 0] * Kr[0, b] + Kr[a, 1] * Kr[1, b] + Kr[a, 2] * Kr[2, b]
-    return A, B, C
-
-
-def _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2):
-    """Rows ``i0 .. i0 + 2`` of ``H``'s parameter columns (from ``c0``) and of ``H_α``: ``∂r/∂p [T | T_α]`` for a
-    reading whose ``∂r/∂p`` has the ``ne`` nonzero columns ``ecol`` with the values ``evals`` (3 x ne). Summed
-    into the local rows ``acc*`` first (inlined: which the compiler vectorises; sums into ``H`` itself it cannot,
-    not knowing that ``H`` and ``T`` are apart: 0.21 against 0.065 ms per gait2354 evaluation)."""
-    width = TT.shape[1]
-    for j in range(width):
-        acc0[j] = 0.0
-        acc1[j] = 0.0
-        acc2[j] = 0.0
-    for e in range(ne):
-        trow = TT[ecol[e]]
-        v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
-        for j in range(width):
-            t_j = trow[j]
-            acc0[j] += v0 * t_j
-            acc1[j] += v1 * t_j
-            acc2[j] += v2 * t_j
-    for j in range(nbeta):
-        H[i0, c0 + j] = acc0[j]
-        H[i0 + 1, c0 + j] = acc1[j]
-        H[i0 + 2, c0 + j] = acc2[j]
-    for j in range(nbeta, width):
-        Ha[i0, j - nbeta] = acc0[j]
-        Ha[i0 + 1, j - nbeta] = acc1[j]
-        Ha[i0 + 2, j - nbeta] = acc2[j]
-
-
-def _cross_into(a, b, out):
-    """``out = a × b`` (3-vectors)."""
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-
-
-def _accel_rotation(wv, dwv, Rm, Kw, out):
-    """``out = ([α]x + [ω]x²) R`` for ``α = dwv``, ``ω = wv`` (``Kw`` scratch)."""
-    Kw[0, 0], Kw[0, 1], Kw[0, 2] = 0.0, -wv[2], wv[1]
-    Kw[1, 0], Kw[1, 1], Kw[1, 2] = wv[2], 0.0, -wv[0]
-    Kw[2, 0], Kw[2, 1], Kw[2, 2] = -wv[1], wv[0], 0.0
-    for a in range(3):
-        for b in range(3):
-            out[a, b] = Kw[a, 0] * Kw[0, b] + Kw[a, 1] * Kw[1, b] + Kw[a, 2] * Kw[2, b]
-    out[0, 1] -= dwv[2]
-    out[0, 2] += dwv[1]
-    out[1, 0] += dwv[2]
-    out[1, 2] -= dwv[0]
-    out[2, 0] -= dwv[1]
-    out[2, 1] += dwv[0]
-    for a in range(3):
-        r0 = out[a, 0] * Rm[0, 0] + out[a, 1] * Rm[1, 0] + out[a, 2] * Rm[2, 0]
-        r1 = out[a, 0] * Rm[0, 1] + out[a, 1] * Rm[1, 1] + out[a, 2] * Rm[2, 1]
-        r2 = out[a, 0] * Rm[0, 2] + out[a, 1] * Rm[1, 2] + out[a, 2] * Rm[2, 2]
-        out[a, 0], out[a, 1], out[a, 2] = r0, r1, r2
-
-
-def _jet(r, rd, rdd, B0, C0, horner, series_s, K0, Q0, K1, K2, Q1, Q2, J0, J1, J2):
-    """``Jl(r)`` and its two time derivatives along ``r(t)`` (``rotations._left_jacobian_jet``), with ``B0``,
-    ``C0``, ``K0 = [r]x`` and ``Q0 = [r]x²`` given (:func:`_rodrigues`); the s-derivatives of B and C from the
-    Horner rows 4, 5 (first) and 7, 8 (second) of ``horner``, or their closed forms beyond ``series_s``."""
-    ss = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-    s1 = 2 * (r[0] * rd[0] + r[1] * rd[1] + r[2] * rd[2])
-    s2 = 2 * ((rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2]) + (r[0] * rdd[0] + r[1] * rdd[1] + r[2] * rdd[2]))
-    if ss < series_s:
-        Bs = 0.0
-        Cs = 0.0
-        Bss = 0.0
-        Css = 0.0
-        for col in range(horner.shape[1]):
-            Bs = Bs * ss + horner[4, col]
-            Cs = Cs * ss + horner[5, col]
-            Bss = Bss * ss + horner[7, col]
-            Css = Css * ss + horner[8, col]
-    else:
-        t = math.sqrt(ss)
-        sn, cs = math.sin(t), math.cos(t)
-        b1 = sn / t**2 - 2 * (1 - cs) / t**3
-        c1 = (1 - cs) / t**3 - 3 * (t - sn) / t**4
-        b2 = cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4
-        c2 = sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5
-        Bs, Cs = b1 / (2 * t), c1 / (2 * t)
-        Bss, Css = (b2 - b1 / t) / (4 * t**2), (c2 - c1 / t) / (4 * t**2)
-    B1, C1 = Bs * s1, Cs * s1
-    B2, C2 = Bss * s1**2 + Bs * s2, Css * s1**2 + Cs * s2
-    K1[0, 0], K1[0, 1], K1[0, 2] = 0.0, -rd[2], rd[1]
-    K1[1, 0], K1[1, 1], K1[1, 2] = rd[2], 0.0, -rd[0]
-    K1[2, 0], K1[2, 1], K1[2, 2] = -rd[1], rd[0], 0.0
-    K2[0, 0], K2[0, 1], K2[0, 2] = 0.0, -rdd[2], rdd[1]
-    K2[1, 0], K2[1, 1], K2[1, 2] = rdd[2], 0.0, -rdd[0]
-    K2[2, 0], K2[2, 1], K2[2, 2] = -rdd[1], rdd[0], 0.0
-    for a in range(3):
-        for b in range(3):
-            k10 = K1[a, 0] * K0[0, b] + K1[a, 1] * K0[1, b] + K1[a, 2] * K0[2, b]
-            k01 = K0[a, 0] * K1[0, b] + K0[a, 1] * K1[1, b] + K0[a, 2] * K1[2, b]
-            Q1[a, b] = k10 + k01
-            k20 = K2[a, 0] * K0[0, b] + K2[a, 1] * K0[1, b] + K2[a, 2] * K0[2, b]
-            k11 = K1[a, 0] * K1[0, b] + K1[a, 1] * K1[1, b] + K1[a, 2] * K1[2, b]
-            k02 = K0[a, 0] * K2[0, b] + K0[a, 1] * K2[1, b] + K0[a, 2] * K2[2, b]
-            Q2[a, b] = k20 + 2 * k11 + k02
-    for a in range(3):
-        for b in range(3):
-            J0[a, b] = (1.0 if a == b else 0.0) + B0 * K0[a, b] + C0 * Q0[a, b]
-            J1[a, b] = B1 * K0[a, b] + B0 * K1[a, b] + C1 * Q0[a, b] + C0 * Q1[a, b]
-            J2[a, b] = (B2 * K0[a, b] + 2 * B1 * K1[a, b] + B0 * K2[a, b]
-                        + C2 * Q0[a, b] + 2 * C1 * Q1[a, b] + C0 * Q2[a, b])
