@@ -47,6 +47,7 @@ ENABLED = os.environ.get("KINEFUSE_COMPILED", "1") != "0"
 
 _kernel = None  # the compiled function, once built; False when numba is not there
 _inertial_kernel = None  # the gyroscopes' and accelerometers' rows (:func:`_inertial`), compiled apart
+_rates_kernel = None  # the rates' kinematics (:func:`_kin_rates`), compiled apart
 
 
 def _get_kernel():
@@ -54,7 +55,7 @@ def _get_kernel():
     numba has nowhere to cache machine code (neither this package's folder nor the user's cache directory is
     writable: ``NUMBA_CACHE_DIR`` names one), since compiling it in every process would cost more than the
     array path saves on most trials."""
-    global _kernel, _inertial_kernel
+    global _kernel, _inertial_kernel, _rates_kernel
     if _kernel is None:
         try:
             import numba
@@ -69,11 +70,12 @@ def _get_kernel():
                                       for f in (_rodrigues, _cross_into, _accel_rotation, _jet)]
             kernel = numba.njit(cache=True, nogil=True)(_evaluate)
             inertial = numba.njit(cache=True, nogil=True)(_inertial)
+            rates = numba.njit(cache=True, nogil=True)(_kin_rates)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernel = False
             return _kernel
         _three_rows, _rodrigues, _cross_into, _accel_rotation, _jet = helpers
-        _kernel, _inertial_kernel = kernel, inertial
+        _kernel, _inertial_kernel, _rates_kernel = kernel, inertial, rates
     return _kernel
 
 
@@ -266,16 +268,23 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
     f0, f1, f2, f3 = (np.zeros(len(bp.coord)) if v is None else np.array(v, dtype=np.float64) for v in f)
     tf0, tf1, tf2, tf3 = (np.zeros(len(bp.tr_coord)) if v is None else np.array(v, dtype=np.float64) for v in tf)
     TT = _param_map(L)
-    out = _kernel(np.array(q, dtype=np.float64), qd, qdd, offsets.reshape(-1, 3), f0, f1, f2, f3, tf0, tf1, tf2,
-                  tf3, rates, *plan.body, plan.off_cols,
+    out = _kernel(np.array(q, dtype=np.float64), offsets.reshape(-1, 3), f0, f1, tf0, tf1, *plan.body, plan.off_cols,
                   pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
                   rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, np.array(L.body.up, dtype=np.float64),
                   gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
                   plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
     res, H, Ha = out[:3]
-    if gys.key.size or acs.key.size:  # (compiled apart: frames without inertial sensors do not wait for it)
+    if rates:  # gyroscopes and accelerometers (compiled apart: frames without them do not wait for it)
+        R, RP, RL, p, dvec, h, u, sv = out[3:]
         b = dict(zip(_BODY_ARGS, plan.body))
-        _inertial_kernel(res, H, Ha, *out[3:], b["chain_coords"], b["chain_segments"], b["coord_segment"],
+        kin = _rates_kernel(np.array(q, dtype=np.float64), qd, qdd, f1, f2, f3, tf1, tf2, tf3, b["segs"], b["nslot"],
+                            b["slot"], b["coord"], b["ex_segs"], b["ex_index"], b["ex_coord"], b["ex_joint"],
+                            b["ex_comp"], b["horner"], b["series_s"], b["tr_segs"], b["tr_row"], b["tr_coord"],
+                            b["tr_axis"], b["free_segs"], b["free_first"], b["free_trans"], b["is_free"],
+                            b["parents"], b["coord_segment"], RP, RL, dvec, h, u, sv)
+        w, vel, dw, acc, hd, hdd, ud, udd = kin
+        _inertial_kernel(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc,
+                         b["chain_coords"], b["chain_segments"], b["coord_segment"],
                          b["parents"], plan.off_cols, b["horner"], b["series_s"],
                          np.array(L.body.gravity, dtype=np.float64),
                          gys.key, gys.rows, gys.values(p_vec), gys.cols, gyz,
@@ -304,7 +313,7 @@ def _param_map(layout) -> np.ndarray:
     return out
 
 
-def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
+def _evaluate(q, offsets, f0, f1, tf0, tf1,
               segs, nslot, slot, axis, K, K2, coord, tail_of, tail,
               ex_segs, ex_index, ex_coord, ex_joint, ex_comp, horner, series_s,
               tr_segs, tr_const, tr_row, tr_coord, tr_axis, free_segs, free_first, free_trans, is_free,
@@ -313,14 +322,11 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
               gcoord, grow, gpar, gown_cols, gz, noise, TT, nbeta, N, with_params):
     """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
     :mod:`..model.jointplan`, :func:`..model.kinematics._assemble`, :meth:`..sensors.marker.Marker.evaluate_many`,
-    :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian`,
-    :meth:`..sensors.goniometer.Goniometer.evaluate_many`, :meth:`..sensors.gyro.Gyro.jacobian` and
-    :meth:`..sensors.accel.Accel.jacobian`. Points (``mseg`` ...: markers and the positions of pose sensors),
-    rotations (``rseg`` ...: the orientations of pose sensors and fused IMU orientations), goniometers (``gcoord``
-    ...), gyroscopes (``ycoord_seg`` ...) and accelerometers (``aseg`` ...), each with its rows, parameters, their
-    columns in ``p`` and its readings. ``rates``: a sensor reads the rates (``qd``, ``qdd``; the functions' higher
-    derivatives ``f2``, ``f3``, ``tf2``, ``tf3``): the velocities, accelerations and the columns' time derivatives
-    are computed too."""
+    :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian`
+    and :meth:`..sensors.goniometer.Goniometer.evaluate_many`. Points (``mseg`` ...: markers and the positions of
+    pose sensors), rotations (``rseg`` ...: the orientations of pose sensors and fused IMU orientations) and
+    goniometers (``gcoord`` ...), each with its rows, parameters, their columns in ``p`` and its readings. Besides the rows, returns what :func:`_kin_rates` and :func:`_inertial`
+    take for a frame with rates."""
     n = q.shape[0]
     S = parents.shape[0]
     M = mseg.shape[0]
@@ -331,22 +337,8 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
     t = np.zeros((S, 3))  # each joint's translation (custom: joint frame; free: parent frame)
     Srows = np.zeros((n, 3))  # per coordinate, its joint-frame rotation axis
     Trows = np.zeros((n, 3))  # ... and translation axis
-    # with rates: the rows' time derivatives, each joint's S θ' and S θ'' + S' θ' (its frame) and its
-    # translation's rates
-    Sd = np.zeros((n, 3))
-    Sdd = np.zeros((n, 3))
-    Td = np.zeros((n, 3))
-    Tdd = np.zeros((n, 3))
-    wj = np.zeros((S, 3))
-    dwj = np.zeros((S, 3))
-    td = np.zeros((S, 3))
-    tdd = np.zeros((S, 3))
+    sv_all = np.empty((axis.shape[0], 3))  # each rotation slot's axis in its joint frame (for _kin_rates)
     sv = np.empty(3)
-    wb = np.empty(3)
-    dwb = np.empty(3)
-    sdv = np.empty(3)
-    sddv = np.empty(3)
-    tmp3 = np.empty(3)
     E = np.empty((3, 3))
     Jc = np.empty((3, 3))
     row = np.empty(3)
@@ -355,8 +347,6 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
         for a in range(3):
             for b in range(3):
                 Jc[a, b] = 1.0 if a == b else 0.0
-            wb[a] = 0.0
-            dwb[a] = 0.0
         for i in range(nslot[j]):
             g = slot[j, i]
             sn = math.sin(f0[g])
@@ -374,21 +364,7 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
                     sv[a] = Jc[a, 0] * axis[g, 0] + Jc[a, 1] * axis[g, 1] + Jc[a, 2] * axis[g, 2]
             for a in range(3):
                 Srows[c, a] += f1[g] * sv[a]
-            if rates:  # ω_{<i} (wb) and α_{<i} (dwb) turn the axis: ṡ = ω_{<i} × s, s̈ = α_{<i} × s + ω_{<i} × ṡ
-                xd, xdd = qd[c], qdd[c]
-                phid = f1[g] * xd
-                phidd = f2[g] * xd * xd + f1[g] * xdd
-                _cross_into(wb, sv, sdv)
-                _cross_into(dwb, sv, sddv)
-                _cross_into(wb, sdv, tmp3)
-                for a in range(3):
-                    sddv[a] += tmp3[a]
-                for a in range(3):
-                    Sd[c, a] += f2[g] * xd * sv[a] + f1[g] * sdv[a]
-                    Sdd[c, a] += (f3[g] * xd * xd + f2[g] * xdd) * sv[a] + 2 * f2[g] * xd * sdv[a] + f1[g] * sddv[a]
-                for a in range(3):
-                    wb[a] += sv[a] * phid
-                    dwb[a] += sv[a] * phidd + sdv[a] * phid
+                sv_all[g, a] = sv[a]
             if i == 0:
                 for a in range(3):
                     for b in range(3):
@@ -410,21 +386,10 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
         for a in range(3):
             for b in range(3):
                 J[k, a, b] = Jc[a, b]
-            wj[k, a] = wb[a]
-            dwj[k, a] = dwb[a]
     # the exponential-map joints: J = exp(r) = I + A [r]x + B [r]x², S = Jl(r) = I + B [r]x + C [r]x²
     Kr = np.empty((3, 3))
     Q = np.empty((3, 3))
     r = np.empty(3)
-    rd = np.empty(3)
-    rdd = np.empty(3)
-    K1 = np.empty((3, 3))
-    K2 = np.empty((3, 3))
-    Q1 = np.empty((3, 3))
-    Q2 = np.empty((3, 3))
-    J0 = np.empty((3, 3))
-    J1 = np.empty((3, 3))
-    J2 = np.empty((3, 3))
     for e in range(ex_segs.shape[0]):
         for a in range(3):
             ci = ex_index[e, a]
@@ -434,24 +399,11 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
         for a in range(3):
             for b in range(3):
                 J[k, a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
-        if rates:  # Jl(r(t)) and its two time derivatives (rotations.exp_left_jacobian_jet)
-            for a in range(3):
-                ci = ex_index[e, a]
-                rd[a] = qd[ci] if ci < n else 0.0
-                rdd[a] = qdd[ci] if ci < n else 0.0
-            _jet(r, rd, rdd, B, C, horner, series_s, Kr, Q, K1, K2, Q1, Q2, J0, J1, J2)
-            for a in range(3):
-                wj[k, a] = J0[a, 0] * rd[0] + J0[a, 1] * rd[1] + J0[a, 2] * rd[2]
-                dwj[k, a] = (J0[a, 0] * rdd[0] + J0[a, 1] * rdd[1] + J0[a, 2] * rdd[2]
-                             + J1[a, 0] * rd[0] + J1[a, 1] * rd[1] + J1[a, 2] * rd[2])
         for d in range(ex_coord.shape[0]):
             if ex_joint[d] == e:
                 cm = ex_comp[d]
                 for a in range(3):
                     Srows[ex_coord[d], a] = (1.0 if a == cm else 0.0) + B * Kr[a, cm] + C * Q[a, cm]
-                    if rates:
-                        Sd[ex_coord[d], a] = J1[a, cm]
-                        Sdd[ex_coord[d], a] = J2[a, cm]
     # translations: custom t = const + Σ f_i(θ) b_i (joint frame), free t = (tx, ty, tz) (parent frame)
     for i in range(tr_segs.shape[0]):
         for a in range(3):
@@ -462,44 +414,17 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
         for a in range(3):
             t[k, a] += tf0[d] * tr_axis[d, a]
             Trows[c, a] += tf1[d] * tr_axis[d, a]
-        if rates:
-            xd, xdd = qd[c], qdd[c]
-            for a in range(3):
-                td[k, a] += tf1[d] * xd * tr_axis[d, a]
-                tdd[k, a] += (tf1[d] * xdd + tf2[d] * xd * xd) * tr_axis[d, a]
-                Td[c, a] += tf2[d] * xd * tr_axis[d, a]
-                Tdd[c, a] += (tf3[d] * xd * xd + tf2[d] * xdd) * tr_axis[d, a]
     for i in range(free_segs.shape[0]):
         cf = free_first[i]
         for a in range(3):
             t[free_segs[i], a] = q[cf + a]
             Trows[cf + a, a] = 1.0
-            if rates:
-                td[free_segs[i], a] = qd[cf + a]
-                tdd[free_segs[i], a] = qdd[cf + a]
     # the tree: R_k = R_l F_k J_k, R_P = R_l F_k, p_k = p_l + R_l o_k + R_T t_k (R_T: R_l for a free joint)
     R = np.empty((S, 3, 3))
     RP = np.empty((S, 3, 3))
     RL = np.empty((S, 3, 3))
     p = np.empty((S, 3))
-    w = np.zeros((S, 3))  # with rates: each segment's angular velocity, velocity, angular acceleration and
-    vel = np.zeros((S, 3))  # acceleration, and its parent's ω and α
-    dw = np.zeros((S, 3))
-    acc = np.zeros((S, 3))
-    WL = np.zeros((S, 3))
-    DWL = np.zeros((S, 3))
-    dvec = np.empty(3)
-    wl = np.empty(3)
-    dwl = np.empty(3)
-    wrel = np.empty(3)
-    dwrel = np.empty(3)
-    tdw = np.empty(3)
-    tddw = np.empty(3)
-    wl_d = np.empty(3)
-    wl_w = np.empty(3)
-    wl_td = np.empty(3)
-    dwl_d = np.empty(3)
-    wwd = np.empty(3)
+    dvec_all = np.empty((S, 3))  # each segment's R_l o + R_T t (for _kin_rates)
     for k in range(S):
         l = parents[k]
         for a in range(3):
@@ -523,47 +448,10 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
             else:
                 d_a += RP[k, a, 0] * t[k, 0] + RP[k, a, 1] * t[k, 1] + RP[k, a, 2] * t[k, 2]
             p[k, a] = d_a if l < 0 else p[l, a] + d_a
-            dvec[a] = d_a
-        if rates:  # ω, v, α, a down the tree (kinematics._assemble)
-            for a in range(3):
-                wl[a] = 0.0 if l < 0 else w[l, a]
-                dwl[a] = 0.0 if l < 0 else dw[l, a]
-                WL[k, a] = wl[a]
-                DWL[k, a] = dwl[a]
-            for a in range(3):
-                wrel[a] = RP[k, a, 0] * wj[k, 0] + RP[k, a, 1] * wj[k, 1] + RP[k, a, 2] * wj[k, 2]
-                dwrel[a] = RP[k, a, 0] * dwj[k, 0] + RP[k, a, 1] * dwj[k, 1] + RP[k, a, 2] * dwj[k, 2]
-                if is_free[k]:
-                    tdw[a] = RL[k, a, 0] * td[k, 0] + RL[k, a, 1] * td[k, 1] + RL[k, a, 2] * td[k, 2]
-                    tddw[a] = RL[k, a, 0] * tdd[k, 0] + RL[k, a, 1] * tdd[k, 1] + RL[k, a, 2] * tdd[k, 2]
-                else:
-                    tdw[a] = RP[k, a, 0] * td[k, 0] + RP[k, a, 1] * td[k, 1] + RP[k, a, 2] * td[k, 2]
-                    tddw[a] = RP[k, a, 0] * tdd[k, 0] + RP[k, a, 1] * tdd[k, 1] + RP[k, a, 2] * tdd[k, 2]
-            _cross_into(wl, dvec, wl_d)
-            _cross_into(wl, wrel, wl_w)
-            _cross_into(wl, tdw, wl_td)
-            _cross_into(dwl, dvec, dwl_d)
-            _cross_into(wl, wl_d, wwd)
-            for a in range(3):
-                w[k, a] = (0.0 if l < 0 else w[l, a]) + wrel[a]
-                vel[k, a] = (0.0 if l < 0 else vel[l, a]) + wl_d[a] + tdw[a]
-                dw[k, a] = (0.0 if l < 0 else dw[l, a]) + dwrel[a] + wl_w[a]
-                acc[k, a] = (0.0 if l < 0 else acc[l, a]) + (dwl_d[a] + wwd[a]) + 2 * wl_td[a] + tddw[a]
+            dvec_all[k, a] = d_a
     # the columns: h_c = F_c S_c, u_c = F_c T_c, F_c the joint frame (the parent's for a free translation)
     h = np.empty((n, 3))
     u = np.empty((n, 3))
-    hd = np.zeros((n, 3))
-    hdd = np.zeros((n, 3))
-    ud = np.zeros((n, 3))
-    udd = np.zeros((n, 3))
-    f1v = np.empty(3)
-    f2v = np.empty(3)
-    wlc = np.empty(3)
-    dwlc = np.empty(3)
-    y0 = np.empty(3)
-    y1 = np.empty(3)
-    z0 = np.empty(3)
-    z1 = np.empty(3)
     for c in range(n):
         k = coord_segment[c]
         for a in range(3):
@@ -573,29 +461,6 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
             else:
                 h[c, a] = RP[k, a, 0] * Srows[c, 0] + RP[k, a, 1] * Srows[c, 1] + RP[k, a, 2] * Srows[c, 2]
                 u[c, a] = RP[k, a, 0] * Trows[c, 0] + RP[k, a, 1] * Trows[c, 1] + RP[k, a, 2] * Trows[c, 2]
-        if rates:  # ḣ = ω_l × h + R S', ḧ = (α_l × + ω_l × ω_l ×) h + 2 ω_l × R S' + R S'' (and u with T)
-            F = RL[k] if free_trans[c] else RP[k]
-            for part in range(2):
-                X0 = h[c] if part == 0 else u[c]
-                D1 = Sd[c] if part == 0 else Td[c]
-                D2 = Sdd[c] if part == 0 else Tdd[c]
-                for a in range(3):
-                    f1v[a] = F[a, 0] * D1[0] + F[a, 1] * D1[1] + F[a, 2] * D1[2]
-                    f2v[a] = F[a, 0] * D2[0] + F[a, 1] * D2[1] + F[a, 2] * D2[2]
-                for a in range(3):
-                    wlc[a] = WL[k, a]
-                    dwlc[a] = DWL[k, a]
-                _cross_into(wlc, X0, y0)
-                _cross_into(wlc, f1v, y1)
-                _cross_into(dwlc, X0, z0)
-                _cross_into(wlc, y0, z1)
-                for a in range(3):
-                    if part == 0:
-                        hd[c, a] = y0[a] + f1v[a]
-                        hdd[c, a] = (z0[a] + z1[a]) + 2 * y1[a] + f2v[a]
-                    else:
-                        ud[c, a] = y0[a] + f1v[a]
-                        udd[c, a] = (z0[a] + z1[a]) + 2 * y1[a] + f2v[a]
     # the points: x = p_k + R_k s, r = (z − x) / σ; ∂x/∂θ_c = h_c × (x − p_c) + u_c on the chain of k;
     # ∂x/∂o_m = R_parent(m) on the chain; ∂x/∂s = R_k
     m_rows = noise.shape[0]
@@ -794,7 +659,7 @@ def _evaluate(q, qd, qdd, offsets, f0, f1, f2, f3, tf0, tf1, tf2, tf3, rates,
             H[j, c0 + jj] = acc0[jj]
         for jj in range(nbeta, width):
             Ha[j, jj - nbeta] = acc0[jj]
-    return res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc
+    return res, H, Ha, R, RP, RL, p, dvec_all, h, u, sv_all
 
 
 def _rodrigues(r, horner, series_s, Kr, Q):
@@ -1123,3 +988,187 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
             ne += 1
         if ne:
             _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
+
+
+def _kin_rates(q, qd, qdd, f1, f2, f3, tf1, tf2, tf3, segs, nslot, slot, coord, ex_segs, ex_index, ex_coord,
+               ex_joint, ex_comp, horner, series_s, tr_segs, tr_row, tr_coord, tr_axis, free_segs, free_first,
+               free_trans, is_free, parents, coord_segment, RP, RL, dvec_all, h, u, sv_all):
+    """The rates' kinematics of a frame whose sensors read them (:func:`..model.kinematics.forward`'s ``v``,
+    ``a``, ``w``, ``dw`` and the columns' time derivatives), from what :func:`_evaluate` returns: compiled apart,
+    so that frames without rates do not wait for it. Returns ``(ω, v, α, a, ḣ, ḧ, u̇, ü)``."""
+    n = q.shape[0]
+    S = parents.shape[0]
+    Sd = np.zeros((n, 3))  # the rows' time derivatives
+    Sdd = np.zeros((n, 3))
+    Td = np.zeros((n, 3))
+    Tdd = np.zeros((n, 3))
+    wj = np.zeros((S, 3))  # each joint's S θ' and S θ'' + S' θ' (its frame)
+    dwj = np.zeros((S, 3))
+    td = np.zeros((S, 3))  # each joint's translation's rates
+    tdd = np.zeros((S, 3))
+    sv = np.empty(3)
+    wb = np.empty(3)
+    dwb = np.empty(3)
+    sdv = np.empty(3)
+    sddv = np.empty(3)
+    tmp3 = np.empty(3)
+    # the rotation slots: ω_{<i} (wb) and α_{<i} (dwb) turn the axis: ṡ = ω_{<i} × s, s̈ = α_{<i} × s + ω_{<i} × ṡ
+    for j in range(segs.shape[0]):
+        for a in range(3):
+            wb[a] = 0.0
+            dwb[a] = 0.0
+        for i in range(nslot[j]):
+            g = slot[j, i]
+            c = coord[g]
+            for a in range(3):
+                sv[a] = sv_all[g, a]
+            xd, xdd = qd[c], qdd[c]
+            phid = f1[g] * xd
+            phidd = f2[g] * xd * xd + f1[g] * xdd
+            _cross_into(wb, sv, sdv)
+            _cross_into(dwb, sv, sddv)
+            _cross_into(wb, sdv, tmp3)
+            for a in range(3):
+                sddv[a] += tmp3[a]
+            for a in range(3):
+                Sd[c, a] += f2[g] * xd * sv[a] + f1[g] * sdv[a]
+                Sdd[c, a] += (f3[g] * xd * xd + f2[g] * xdd) * sv[a] + 2 * f2[g] * xd * sdv[a] + f1[g] * sddv[a]
+            for a in range(3):
+                wb[a] += sv[a] * phid
+                dwb[a] += sv[a] * phidd + sdv[a] * phid
+        k = segs[j]
+        for a in range(3):
+            wj[k, a] = wb[a]
+            dwj[k, a] = dwb[a]
+    # the exponential-map joints: Jl(r(t)) and its two time derivatives (rotations.exp_left_jacobian_jet)
+    Kr = np.empty((3, 3))
+    Q = np.empty((3, 3))
+    r = np.empty(3)
+    rd = np.empty(3)
+    rdd = np.empty(3)
+    K1 = np.empty((3, 3))
+    K2 = np.empty((3, 3))
+    Q1 = np.empty((3, 3))
+    Q2 = np.empty((3, 3))
+    J0 = np.empty((3, 3))
+    J1 = np.empty((3, 3))
+    J2 = np.empty((3, 3))
+    for e in range(ex_segs.shape[0]):
+        for a in range(3):
+            ci = ex_index[e, a]
+            r[a] = q[ci] if ci < n else 0.0
+            rd[a] = qd[ci] if ci < n else 0.0
+            rdd[a] = qdd[ci] if ci < n else 0.0
+        _, B, C = _rodrigues(r, horner, series_s, Kr, Q)
+        _jet(r, rd, rdd, B, C, horner, series_s, Kr, Q, K1, K2, Q1, Q2, J0, J1, J2)
+        k = ex_segs[e]
+        for a in range(3):
+            wj[k, a] = J0[a, 0] * rd[0] + J0[a, 1] * rd[1] + J0[a, 2] * rd[2]
+            dwj[k, a] = (J0[a, 0] * rdd[0] + J0[a, 1] * rdd[1] + J0[a, 2] * rdd[2]
+                         + J1[a, 0] * rd[0] + J1[a, 1] * rd[1] + J1[a, 2] * rd[2])
+        for d in range(ex_coord.shape[0]):
+            if ex_joint[d] == e:
+                cm = ex_comp[d]
+                for a in range(3):
+                    Sd[ex_coord[d], a] = J1[a, cm]
+                    Sdd[ex_coord[d], a] = J2[a, cm]
+    # translations: custom t' = Σ f_i' θ' b_i, t'' = Σ (f_i' θ'' + f_i'' θ'²) b_i; free (t', t'') = (θ', θ'')
+    for d in range(tr_coord.shape[0]):
+        k = tr_segs[tr_row[d]]
+        c = tr_coord[d]
+        xd, xdd = qd[c], qdd[c]
+        for a in range(3):
+            td[k, a] += tf1[d] * xd * tr_axis[d, a]
+            tdd[k, a] += (tf1[d] * xdd + tf2[d] * xd * xd) * tr_axis[d, a]
+            Td[c, a] += tf2[d] * xd * tr_axis[d, a]
+            Tdd[c, a] += (tf3[d] * xd * xd + tf2[d] * xdd) * tr_axis[d, a]
+    for i in range(free_segs.shape[0]):
+        cf = free_first[i]
+        for a in range(3):
+            td[free_segs[i], a] = qd[cf + a]
+            tdd[free_segs[i], a] = qdd[cf + a]
+    # ω, v, α, a down the tree (kinematics._assemble)
+    w = np.zeros((S, 3))
+    vel = np.zeros((S, 3))
+    dw = np.zeros((S, 3))
+    acc = np.zeros((S, 3))
+    WL = np.zeros((S, 3))  # each segment's parent's ω and α
+    DWL = np.zeros((S, 3))
+    dvec = np.empty(3)
+    wl = np.empty(3)
+    dwl = np.empty(3)
+    wrel = np.empty(3)
+    dwrel = np.empty(3)
+    tdw = np.empty(3)
+    tddw = np.empty(3)
+    wl_d = np.empty(3)
+    wl_w = np.empty(3)
+    wl_td = np.empty(3)
+    dwl_d = np.empty(3)
+    wwd = np.empty(3)
+    for k in range(S):
+        l = parents[k]
+        for a in range(3):
+            dvec[a] = dvec_all[k, a]
+        for a in range(3):
+            wl[a] = 0.0 if l < 0 else w[l, a]
+            dwl[a] = 0.0 if l < 0 else dw[l, a]
+            WL[k, a] = wl[a]
+            DWL[k, a] = dwl[a]
+        for a in range(3):
+            wrel[a] = RP[k, a, 0] * wj[k, 0] + RP[k, a, 1] * wj[k, 1] + RP[k, a, 2] * wj[k, 2]
+            dwrel[a] = RP[k, a, 0] * dwj[k, 0] + RP[k, a, 1] * dwj[k, 1] + RP[k, a, 2] * dwj[k, 2]
+            if is_free[k]:
+                tdw[a] = RL[k, a, 0] * td[k, 0] + RL[k, a, 1] * td[k, 1] + RL[k, a, 2] * td[k, 2]
+                tddw[a] = RL[k, a, 0] * tdd[k, 0] + RL[k, a, 1] * tdd[k, 1] + RL[k, a, 2] * tdd[k, 2]
+            else:
+                tdw[a] = RP[k, a, 0] * td[k, 0] + RP[k, a, 1] * td[k, 1] + RP[k, a, 2] * td[k, 2]
+                tddw[a] = RP[k, a, 0] * tdd[k, 0] + RP[k, a, 1] * tdd[k, 1] + RP[k, a, 2] * tdd[k, 2]
+        _cross_into(wl, dvec, wl_d)
+        _cross_into(wl, wrel, wl_w)
+        _cross_into(wl, tdw, wl_td)
+        _cross_into(dwl, dvec, dwl_d)
+        _cross_into(wl, wl_d, wwd)
+        for a in range(3):
+            w[k, a] = (0.0 if l < 0 else w[l, a]) + wrel[a]
+            vel[k, a] = (0.0 if l < 0 else vel[l, a]) + wl_d[a] + tdw[a]
+            dw[k, a] = (0.0 if l < 0 else dw[l, a]) + dwrel[a] + wl_w[a]
+            acc[k, a] = (0.0 if l < 0 else acc[l, a]) + (dwl_d[a] + wwd[a]) + 2 * wl_td[a] + tddw[a]
+    # the columns' time derivatives: ḣ = ω_l × h + R S', ḧ = (α_l × + ω_l × ω_l ×) h + 2 ω_l × R S' + R S'' (u with T)
+    hd = np.zeros((n, 3))
+    hdd = np.zeros((n, 3))
+    ud = np.zeros((n, 3))
+    udd = np.zeros((n, 3))
+    f1v = np.empty(3)
+    f2v = np.empty(3)
+    wlc = np.empty(3)
+    dwlc = np.empty(3)
+    y0 = np.empty(3)
+    y1 = np.empty(3)
+    z0 = np.empty(3)
+    z1 = np.empty(3)
+    for c in range(n):
+        k = coord_segment[c]
+        F = RL[k] if free_trans[c] else RP[k]
+        for part in range(2):
+            X0 = h[c] if part == 0 else u[c]
+            D1 = Sd[c] if part == 0 else Td[c]
+            D2 = Sdd[c] if part == 0 else Tdd[c]
+            for a in range(3):
+                f1v[a] = F[a, 0] * D1[0] + F[a, 1] * D1[1] + F[a, 2] * D1[2]
+                f2v[a] = F[a, 0] * D2[0] + F[a, 1] * D2[1] + F[a, 2] * D2[2]
+            for a in range(3):
+                wlc[a] = WL[k, a]
+                dwlc[a] = DWL[k, a]
+            _cross_into(wlc, X0, y0)
+            _cross_into(wlc, f1v, y1)
+            _cross_into(dwlc, X0, z0)
+            _cross_into(wlc, y0, z1)
+            for a in range(3):
+                if part == 0:
+                    hd[c, a] = y0[a] + f1v[a]
+                    hdd[c, a] = (z0[a] + z1[a]) + 2 * y1[a] + f2v[a]
+                else:
+                    ud[c, a] = y0[a] + f1v[a]
+                    udd[c, a] = (z0[a] + z1[a]) + 2 * y1[a] + f2v[a]
+    return w, vel, dw, acc, hd, hdd, ud, udd
