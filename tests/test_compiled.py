@@ -1,20 +1,20 @@
-"""The compiled evaluation of frames of markers, pose sensors, fused IMU orientations, gyroscopes, accelerometers and
-goniometers (kinefuse.estimation.compiled): the forward kinematics of the joint plan (with the rates where a
-sensor reads them), the readings' residuals and their whitened Jacobian in state coordinates in one numba
-function.
+"""The compiled evaluation of frames of markers, pose sensors, fused IMU orientations, gyroscopes, accelerometers,
+magnetometers and goniometers (kinefuse.estimation.compiled): the forward kinematics of the joint plan (with the
+rates where a sensor reads them), the readings' residuals and their whitened Jacobian in state coordinates, in
+compiled functions (numba).
 
 Checked:
 - on OpenSim's gait2354, Rajagopal and arm26 bodies, the built-in fullbody and arm7, and the custom body of
   tests/test_fast_custom_joint.py with every planned joint kind (free, ball, axis2, Euler, hinge, fixed; custom
   joints with constant turns before and between driven axes, constant shifts, spline, polynomial, multiplier,
   composite and piecewise-linear functions, a translation-only joint), with markers on every segment,
-  goniometers, pose sensors, orientation sensors, gyroscopes and accelerometers (rows interleaved), the
-  parameters estimated (joint offsets, placements, sensor rotations, headings, gains and biases) or not, at
-  states with random rates: a frame's residuals, Jacobian and held combinations' Jacobian equal the
-  array path's (``forward`` and ``stack``) to rounding at random states;
+  goniometers, pose sensors, orientation sensors, gyroscopes, accelerometers and magnetometers (rows
+  interleaved), the parameters estimated (joint offsets, placements, sensor rotations, headings, gains and
+  biases) or not, at states with random rates: a frame's residuals, Jacobian and held combinations' Jacobian
+  equal the array path's (``forward`` and ``stack``) to rounding;
 - the Jacobian equals central differences of the residuals, the rates' columns included;
-- a frame with another kind of sensor (a magnetometer), a body with a joint the plan does not take and a
-  non-finite state take the array path, and so does every frame where numba can cache nothing;
+- a frame with a sensor type of the user's own, a body with a joint the plan does not take and a non-finite
+  state take the array path, and so does every frame where numba can cache nothing;
 - the filter's estimates are the same both ways (markers, pose sensors, fused orientations, accelerometers and
   gyroscopes).
 """
@@ -35,6 +35,7 @@ from kinefuse.model.spec import load_spec, parse_spec
 from kinefuse.sensors.accel import Accel
 from kinefuse.sensors.goniometer import Goniometer
 from kinefuse.sensors.gyro import Gyro
+from kinefuse.sensors.magnetometer import Magnetometer
 from kinefuse.sensors.marker import Marker
 from kinefuse.sensors.orientation import Orientation
 from kinefuse.sensors.pose import Pose
@@ -51,8 +52,9 @@ def _body(name: str) -> Body:
 
 def _sensors(body: Body, rng, imus: bool = True) -> tuple:
     """Two markers per segment (placements estimated, std 1 cm), a goniometer after every third marker (gain and
-    bias estimated) and a pose sensor on every other segment (placement and rotation estimated, the rotation's x
-    component known), so that the three kinds' rows interleave."""
+    bias estimated), a pose sensor on every other segment (placement and rotation estimated, the rotation's x
+    component known), an orientation sensor on every third, and (``imus``) an accelerometer, a gyroscope and a
+    magnetometer on every third, so that the kinds' rows interleave."""
     out = []
     for k in range(body.nsegments):
         for j in range(2):
@@ -75,6 +77,9 @@ def _sensors(body: Body, rng, imus: bool = True) -> tuple:
             out.append(Accel(name=f"A{k}", segment=k,
                              mean=np.r_[rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.1],
                              std=np.array([0.01, 0.01, 0.01, 0.05, 0.0, 0.05, 0.1, 0.1, 0.1]), noise=np.full(3, 0.1)))
+            out.append(Magnetometer(name=f"B{k}", segment=k,
+                                    mean=np.r_[rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.01, 1.1],
+                                    std=np.array([0.05, 0.0, 0.05, 0.01, 0.01, 0.0, 0.05]), noise=np.full(3, 0.01)))
     return tuple(out)
 
 
@@ -90,10 +95,11 @@ def _reading(sensor, rng) -> np.ndarray:
 
 
 def _with_offset_stds(body: Body) -> Body:
-    """The body with every joint offset estimated (prior std 2 cm) where it was not."""
+    """The body with every joint offset estimated (prior std 2 cm) where it was not, and an earth field for the
+    magnetometers."""
     segs = tuple(replace(s, offset_std=np.where(np.asarray(s.offset_std) > 0, s.offset_std, 0.02))
                  for s in body.segments)
-    return Body(body.name, segs, body.gravity)
+    return Body(body.name, segs, body.gravity, np.array([0.2, 0.05, -0.4]))
 
 
 def _case(name: str, calibration: str, seed: int = 0):
@@ -160,18 +166,21 @@ def test_frames_the_kernel_does_not_take_use_the_array_path():
     from kinefuse.model.joints import Joint
     from kinefuse.sensors.registry import build_model
 
-    # a magnetometer beside a marker
-    spec = {"model": {"name": "mag", "magnetic_field": [0.2, 0.0, -0.4]},
+    # a sensor type of the user's own (kinefuse.sensors.registry.register_sensor_type; here a subclass of the
+    # marker, which may read differently) beside a marker
+    class Custom(Marker):
+        kind = "custom_marker"
+
+    spec = {"model": {"name": "custom"},
             "segments": [{"name": "a", "parent": "world", "joint": "ball", "offset": [0.0, 0.0, 1.0]}],
-            "sensors": [{"name": "g", "type": "magnetometer", "segment": "a", "noise": 0.01},
-                        {"name": "m", "type": "marker", "segment": "a", "position": [0.1, 0.0, 0.0], "noise": 0.003}]}
-    mag = build_model(parse_spec(spec))
-    layout = build_layout(mag.body, mag.sensors, EstimationOptions(), None)
-    present = [(i, np.r_[0.2, 0.0, -0.4] if s.kind == "magnetometer" else np.zeros(s.dim))
-               for i, s in enumerate(mag.sensors)]
-    assert {s.kind for s in mag.sensors} == {"magnetometer", "marker"}
+            "sensors": [{"name": "m", "type": "marker", "segment": "a", "position": [0.1, 0.0, 0.0], "noise": 0.003}]}
+    model = build_model(parse_spec(spec))
+    sensors = model.sensors + (Custom(name="c", segment=0, mean=np.zeros(3), std=np.full(3, 0.01),
+                                      noise=np.full(3, 0.003)),)
+    layout = build_layout(model.body, sensors, EstimationOptions(), None)
+    present = [(i, np.zeros(3)) for i in range(2)]
     assert _Frame(layout, present, True).compiled is None
-    assert _Frame(layout, present[1:], True).compiled is not None  # the marker alone is taken
+    assert _Frame(layout, present[:1], True).compiled is not None  # the marker alone is taken
     # a joint the plan leaves to Joint.jet (an axis that is not a unit vector), with markers
     seg = Segment("a", -1, Joint("hinge", ("angle",), axis=(0.0, 0.0, 2.0)), np.zeros(3), np.zeros(3), np.zeros(3),
                   np.zeros(1), np.ones(1))

@@ -1,27 +1,29 @@
-"""Frames of marker, pose, fused-orientation, gyroscope, accelerometer and goniometer readings evaluated by one
-compiled function (numba): the forward kinematics of the body's joint plan (with the velocities and accelerations
-where a sensor reads them), the readings' residuals and their Jacobian in state coordinates, whitened, in one
-loop nest.
+"""Frames evaluated by compiled functions (numba): the forward kinematics of the body's joint plan (with the
+velocities and accelerations where a sensor reads them), the readings' residuals and their Jacobian in state
+coordinates, whitened, in loop nests.
 
-What it computes is what :meth:`.filter._Frame.measure` computes through :func:`..model.kinematics.forward`
+What they compute is what :meth:`.filter._Frame.measure` computes through :func:`..model.kinematics.forward`
 (``columns=True``, with the rates where a sensor reads them), :func:`.assemble.stack` (the sensors'
-``evaluate_many``) and the products with ``∂p/∂β`` and ``∂p/∂α``, for frames whose readings are all markers,
-pose sensors, fused IMU orientations, gyroscopes, accelerometers or goniometers (an IK setup's coordinate tasks
-are goniometers): the same formulas, one segment, coordinate and
-reading at a time, instead of a few hundred small array operations, which were most of such a frame's time
+``evaluate_many``) and the products with ``∂p/∂β`` and ``∂p/∂α``, for frames whose readings are all of the
+built-in types (markers, pose sensors, fused IMU orientations, gyroscopes, accelerometers, magnetometers and
+goniometers; an IK setup's coordinate tasks are goniometers): the same formulas, one segment, coordinate and
+reading at a time, instead of a few hundred small array operations, which were most of a frame's time
 (``bench/profile_frame.py``). ``∂x/∂p`` has a few nonzero columns per reading (the offsets of its chain, its own
-placement), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T`` only, not formed as a dense product. The
+parameters), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T`` only, not formed as a dense product. The
 results agree with the array path to rounding (the order of the floating-point operations differs):
 ``tests/test_compiled.py`` compares the two on OpenSim's and the built-in bodies.
 
-It takes the joints of :mod:`..model.jointplan` (hinges, Euler and custom joints with unit axes, ball, free and
-two-axis joints); the custom joints' functions are evaluated in Python first, as the plan does. The array path
-takes the rest: a body with a joint the plan leaves to :meth:`..model.joints.Joint.jet`, a frame with another
-kind of sensor (a magnetometer), a non-finite state, and every
-frame with ``KINEFUSE_COMPILED=0`` or without numba. numba is imported when a layout first has such a frame
-(:func:`prepare`, before the filter's timed loop), not with kinefuse; its machine code is cached next to this
-file (``cache=True``): the first run on a machine compiles the kernel (about 8 s), later runs load it (about
-0.35 s with the import).
+Three functions, compiled apart so that a frame compiles only what it needs: :func:`_evaluate` (the kinematics
+without rates; points, rotations, goniometers), :func:`_kin_rates` (the rates' kinematics) and :func:`_inertial`
+(gyroscopes, accelerometers, magnetometers). They take the joints of :mod:`..model.jointplan` (hinges, Euler and
+custom joints with unit axes, ball, free and two-axis joints); the custom joints' functions are evaluated in
+Python first, as the plan does. The array path takes the rest: a body with a joint the plan leaves to
+:meth:`..model.joints.Joint.jet`, a frame with a sensor type of the user's own
+(:func:`..sensors.registry.register_sensor_type`), a non-finite state, and every frame with
+``KINEFUSE_COMPILED=0`` or without numba. numba is imported when a layout first has such a frame
+(:func:`prepare`, before the filter's timed loop), not with kinefuse; the machine code is cached next to this file
+(``cache=True``): a machine's first run compiles (about 8 s for marker frames, 7.5 s more for inertial ones),
+later runs load it (about 0.35 s with the import).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from ..model.rotations import _HORNER_TABLE, _SERIES_ANGLE
 from ..sensors.accel import Accel
 from ..sensors.goniometer import Goniometer
 from ..sensors.gyro import Gyro
+from ..sensors.magnetometer import Magnetometer
 from ..sensors.marker import Marker
 from ..sensors.orientation import Orientation
 from ..sensors.pose import Pose
@@ -120,16 +123,17 @@ class FramePlan:
 
 
 #: the sensor types the kernel takes: per type, the kinds of its readings (0 points, 1 rotations, 2 goniometers,
-#: 3 gyroscopes, 4 accelerometers), each with its parameters, the part of the reading and its first row among the
+#: 3 gyroscopes, 4 accelerometers, 5 magnetometers), each with its parameters, the part of the reading and its first row among the
 #: sensor's rows
 _TAKES = {Marker: ((0, slice(0, 3), slice(0, 3), 0),),
           Pose: ((0, slice(0, 3), slice(0, 3), 0), (1, slice(3, 6), slice(3, 7), 3)),
           Orientation: ((1, slice(0, 4), slice(0, 4), 0),),
           Goniometer: ((2, slice(0, 2), slice(0, 1), 0),),
           Gyro: ((3, slice(0, 6), slice(0, 3), 0),),
-          Accel: ((4, slice(0, 9), slice(0, 3), 0),)}
-_WIDTH = (3, 4, 2, 6, 9)  # each kind's parameters
-_READ = (3, 4, 1, 3, 3)  # each kind's reading components
+          Accel: ((4, slice(0, 9), slice(0, 3), 0),),
+          Magnetometer: ((5, slice(0, 7), slice(0, 3), 0),)}
+_WIDTH = (3, 4, 2, 6, 9, 7)  # each kind's parameters
+_READ = (3, 4, 1, 3, 3, 3)  # each kind's reading components
 
 
 #: the names of :func:`body_arrays`' items, in the kernel's argument order
@@ -195,7 +199,7 @@ def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
     off_cols[np.asarray(params.offset_flat, dtype=np.int64)] = np.arange(len(params.offset_flat))
     own_of = {i: dict(zip(own.tolist(), pidx.tolist())) for i, own, pidx in params.sensor_slices}
     parts: list[dict[str, list]] = [{f: [] for f in ("key", "rows", "prior", "flat", "pidx", "cols", "at", "parts")}
-                                    for _ in range(5)]
+                                    for _ in range(6)]
     start = 0
     for j, i in enumerate(sensors):
         s = layout.sensors[i]
@@ -253,8 +257,8 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
     offsets[L.params.offset_flat] = p_vec[: len(L.params.offset_flat)]
     if not math.isfinite(q.sum() + offsets.sum()):
         return None
-    (pts, rts, gns, gys, acs), (pz, rz, gz, gyz, acz) = plan.kinds, plan.z
-    rates = plan.rates
+    (pts, rts, gns, gys, acs, mgs), (pz, rz, gz, gyz, acz, mgz) = plan.kinds, plan.z
+    rates = plan.rates or bool(mgs.key.size)  # (the magnetometers' rows are the inertial kernel's)
     if rates:
         qd, qdd = np.array(X[n:2 * n]), np.array(X[2 * n:3 * n])
         if not math.isfinite(qd.sum() + qdd.sum()):
@@ -289,6 +293,8 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
                          np.array(L.body.gravity, dtype=np.float64),
                          gys.key, gys.rows, gys.values(p_vec), gys.cols, gyz,
                          acs.key, acs.rows, acs.values(p_vec), acs.cols, acz,
+                         mgs.key, mgs.rows, mgs.values(p_vec), mgs.cols, mgz,
+                         np.zeros(3) if L.body.magnetic_field is None else np.array(L.body.magnetic_field, float),
                          plan.noise, TT, L.nparams, bool(with_params and L.nparams))
     return res, H, Ha
 
@@ -798,9 +804,10 @@ def _jet(r, rd, rdd, B0, C0, horner, series_s, K0, Q0, K1, K2, Q1, Q2, J0, J1, J
 
 def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_coords, chain_segments, coord_segment,
               parents, off_cols, horner, series_s, gravity, ycoord_seg, yrow, ypar, yown, yz,
-              aseg, arow, apar, aown, areading, noise, TT, nbeta, with_params):
-    """The rows of a frame's gyroscopes and accelerometers, into ``res``, ``H`` and ``H_α`` (from the kinematics
-    :func:`_evaluate` returns, with the rates): compiled apart, so that frames without them do not wait for it."""
+              aseg, arow, apar, aown, areading, bseg, brow, bpar, bown, breading, field, noise, TT, nbeta, with_params):
+    """The rows of a frame's gyroscopes, accelerometers and magnetometers, into ``res``, ``H`` and ``H_α`` (from
+    the kinematics of :func:`_evaluate` and :func:`_kin_rates`): compiled apart, so that frames without them do not
+    wait for it."""
     n = h.shape[0]
     S = parents.shape[0]
     c0 = 3 * n
@@ -988,7 +995,56 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
             ne += 1
         if ne:
             _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
-
+    # the magnetometers: reading gain y + bias, y = M m (M = R_sᵀ R_kᵀ, m the field); ∂/∂θ_c = −gain M (h_c × m)
+    # on the chain; ∂/∂ρ = gain [y]x Jr(ρ), ∂/∂bias = I, ∂/∂gain = y
+    for i in range(bseg.shape[0]):
+        k = bseg[i]
+        i0 = brow[i]
+        gain = bpar[i, 6]
+        for a in range(3):
+            r[a] = bpar[i, a]
+        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
+        for a in range(3):
+            for b in range(3):
+                Rs[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+                Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]
+        for a in range(3):
+            for b in range(3):
+                Mk[a, b] = Rs[0, a] * R[k, b, 0] + Rs[1, a] * R[k, b, 1] + Rs[2, a] * R[k, b, 2]
+        for a in range(3):
+            yv[a] = Mk[a, 0] * field[0] + Mk[a, 1] * field[1] + Mk[a, 2] * field[2]
+            res[i0 + a] = (breading[i, a] - (gain * yv[a] + bpar[i, 3 + a])) / noise[i0 + a]
+        for c in range(n):
+            if not chain_coords[k, c]:
+                continue
+            for a in range(3):
+                hc[a] = h[c, a]
+            _cross_into(hc, field, tmp3)
+            for a in range(3):
+                H[i0 + a, c] = (-gain * (Mk[a, 0] * tmp3[0] + Mk[a, 1] * tmp3[1] + Mk[a, 2] * tmp3[2])
+                                * (1.0 / noise[i0 + a]))
+        if not with_params:
+            continue
+        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -yv[2], yv[1]  # [y]x
+        Kr[1, 0], Kr[1, 1], Kr[1, 2] = yv[2], 0.0, -yv[0]
+        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -yv[1], yv[0], 0.0
+        ne = 0
+        for o in range(7):
+            col = bown[i, o]
+            if col < 0:
+                continue
+            ecol[ne] = col
+            for a in range(3):
+                if o < 3:
+                    val = gain * (Kr[a, 0] * Jr[0, o] + Kr[a, 1] * Jr[1, o] + Kr[a, 2] * Jr[2, o])
+                elif o < 6:
+                    val = 1.0 if a == o - 3 else 0.0
+                else:
+                    val = yv[a]
+                evals[a, ne] = val * (1.0 / noise[i0 + a])
+            ne += 1
+        if ne:
+            _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
 
 def _kin_rates(q, qd, qdd, f1, f2, f3, tf1, tf2, tf3, segs, nslot, slot, coord, ex_segs, ex_index, ex_coord,
                ex_joint, ex_comp, horner, series_s, tr_segs, tr_row, tr_coord, tr_axis, free_segs, free_first,
