@@ -90,7 +90,8 @@ def _reading(sensor, rng) -> np.ndarray:
         return rng.normal(size=3) * 2.0 + np.array([0.0, 0.0, 9.81])
     if sensor.kind in ("pose", "orientation"):  # (a position and) a unit quaternion within about 60 deg of the identity
         q = np.r_[1.0, rng.normal(size=3) * 0.3]
-        return np.r_[rng.normal(size=3) * 0.05, q / np.linalg.norm(q)] if sensor.kind == "pose" else q / np.linalg.norm(q)
+        q = q / np.linalg.norm(q)
+        return np.r_[rng.normal(size=3) * 0.05, q] if sensor.kind == "pose" else q
     return rng.normal(size=3) * 0.05
 
 

@@ -123,8 +123,8 @@ class FramePlan:
 
 
 #: the sensor types the kernel takes: per type, the kinds of its readings (0 points, 1 rotations, 2 goniometers,
-#: 3 gyroscopes, 4 accelerometers, 5 magnetometers), each with its parameters, the part of the reading and its first row among the
-#: sensor's rows
+#: 3 gyroscopes, 4 accelerometers, 5 magnetometers), each with its parameters, the part of the reading and its
+#: first row among the sensor's rows
 _TAKES = {Marker: ((0, slice(0, 3), slice(0, 3), 0),),
           Pose: ((0, slice(0, 3), slice(0, 3), 0), (1, slice(3, 6), slice(3, 7), 3)),
           Orientation: ((1, slice(0, 4), slice(0, 4), 0),),
@@ -331,8 +331,8 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
     :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian`
     and :meth:`..sensors.goniometer.Goniometer.evaluate_many`. Points (``mseg`` ...: markers and the positions of
     pose sensors), rotations (``rseg`` ...: the orientations of pose sensors and fused IMU orientations) and
-    goniometers (``gcoord`` ...), each with its rows, parameters, their columns in ``p`` and its readings. Besides the rows, returns what :func:`_kin_rates` and :func:`_inertial`
-    take for a frame with rates."""
+    goniometers (``gcoord`` ...), each with its rows, parameters, their columns in ``p`` and its readings.
+    Besides the rows, returns what :func:`_kin_rates` and :func:`_inertial` take for a frame with rates."""
     n = q.shape[0]
     S = parents.shape[0]
     M = mseg.shape[0]
@@ -443,7 +443,8 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
         else:
             for a in range(3):
                 for b in range(3):
-                    RP[k, a, b] = RL[k, a, 0] * frame_R[k, 0, b] + RL[k, a, 1] * frame_R[k, 1, b] + RL[k, a, 2] * frame_R[k, 2, b]
+                    RP[k, a, b] = (RL[k, a, 0] * frame_R[k, 0, b] + RL[k, a, 1] * frame_R[k, 1, b]
+                                   + RL[k, a, 2] * frame_R[k, 2, b])
         for a in range(3):
             for b in range(3):
                 R[k, a, b] = RP[k, a, 0] * J[k, 0, b] + RP[k, a, 1] * J[k, 1, b] + RP[k, a, 2] * J[k, 2, b]
@@ -564,7 +565,8 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
                 best, kk = Rp[d, d], d + 1
         if kk == 0:
             sq = 2 * math.sqrt(1 + tr)
-            qp[0], qp[1], qp[2], qp[3] = sq / 4, (Rp[2, 1] - Rp[1, 2]) / sq, (Rp[0, 2] - Rp[2, 0]) / sq, (Rp[1, 0] - Rp[0, 1]) / sq
+            qp[0], qp[1] = sq / 4, (Rp[2, 1] - Rp[1, 2]) / sq
+            qp[2], qp[3] = (Rp[0, 2] - Rp[2, 0]) / sq, (Rp[1, 0] - Rp[0, 1]) / sq
         else:
             d0 = kk - 1
             d1, d2 = (d0 + 1) % 3, (d0 + 2) % 3
