@@ -68,9 +68,10 @@ def _get_kernel():
         # (the helpers compiled first: numba resolves the kernel's calls to them when compiling it)
         global _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet
         try:
-            three_rows = numba.njit(cache=True, nogil=True, inline="always")(_three_rows)  # (vectorised: inlined)
-            helpers = [three_rows] + [numba.njit(cache=True, nogil=True)(f)
-                                      for f in (_rodrigues, _cross_into, _accel_rotation, _jet)]
+            # (_three_rows inlined: vectorised so; _rodrigues inlined: a marker frame's first call then loads one
+            # compiled library from the cache, not two, 0.05-0.1 s of the start-up)
+            inline = [numba.njit(cache=True, nogil=True, inline="always")(f) for f in (_three_rows, _rodrigues)]
+            helpers = inline + [numba.njit(cache=True, nogil=True)(f) for f in (_cross_into, _accel_rotation, _jet)]
             kernel = numba.njit(cache=True, nogil=True)(_evaluate)
             inertial = numba.njit(cache=True, nogil=True)(_inertial)
             rates = numba.njit(cache=True, nogil=True)(_kin_rates)
