@@ -48,13 +48,13 @@ from ..sensors.pose import Pose
 #: ``KINEFUSE_COMPILED=0`` sets it at import
 ENABLED = os.environ.get("KINEFUSE_COMPILED", "1") != "0"
 
-_kernel = None  # the compiled function, once built; False when numba is not there
-_inertial_kernel = None  # the gyroscopes' and accelerometers' rows (:func:`_inertial`), compiled apart
+_kernel = None  # :func:`_evaluate` compiled, once built; False when numba is not there (or cannot cache)
+_inertial_kernel = None  # the inertial sensors' and magnetometers' rows (:func:`_inertial`), compiled apart
 _rates_kernel = None  # the rates' kinematics (:func:`_kin_rates`), compiled apart
 
 
 def _get_kernel():
-    """The compiled kernel, built on first use; False (every frame on the array path) without numba, or where
+    """The compiled kernels, built on first use; False (every frame on the array path) without numba, or where
     numba has nowhere to cache machine code (neither this package's folder nor the user's cache directory is
     writable: ``NUMBA_CACHE_DIR`` names one), since compiling it in every process would cost more than the
     array path saves on most trials."""
@@ -279,7 +279,7 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
                   gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
                   plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
     res, H, Ha = out[:3]
-    if rates:  # gyroscopes and accelerometers (compiled apart: frames without them do not wait for it)
+    if rates:  # inertial sensors and magnetometers (compiled apart: frames without them do not wait for them)
         R, RP, RL, p, dvec, h, u, sv = out[3:]
         b = dict(zip(_BODY_ARGS, plan.body))
         kin = _rates_kernel(np.array(q, dtype=np.float64), qd, qdd, f1, f2, f3, tf1, tf2, tf3, b["segs"], b["nslot"],
