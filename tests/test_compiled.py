@@ -42,6 +42,7 @@ from kinefuse.sensors.pose import Pose
 
 from test_fast_custom_joint import SPEC, _osim_body
 
+
 def _body(name: str) -> Body:
     if name in ("gait2354", "rajagopal", "arm26"):
         return _osim_body(name)
@@ -50,11 +51,11 @@ def _body(name: str) -> Body:
     return load_spec(name).body
 
 
-def _sensors(body: Body, rng, imus: bool = True) -> tuple:
+def _sensors(body: Body, rng) -> tuple:
     """Two markers per segment (placements estimated, std 1 cm), a goniometer after every third marker (gain and
     bias estimated), a pose sensor on every other segment (placement and rotation estimated, the rotation's x
-    component known), an orientation sensor on every third, and (``imus``) an accelerometer, a gyroscope and a
-    magnetometer on every third, so that the kinds' rows interleave."""
+    component known), an orientation sensor on every third, and an accelerometer, a gyroscope and a magnetometer
+    on every third, so that the kinds' rows interleave."""
     out = []
     for k in range(body.nsegments):
         for j in range(2):
@@ -71,7 +72,7 @@ def _sensors(body: Body, rng, imus: bool = True) -> tuple:
         if k % 3 == 0:
             out.append(Orientation(name=f"O{k}", segment=k, mean=np.r_[rng.normal(size=3) * 0.3, 0.4],
                                    std=np.array([0.05, 0.0, 0.05, 0.1]), noise=np.full(3, 0.015)))
-        if imus and k % 3 == 1:
+        if k % 3 == 1:
             out.append(Gyro(name=f"Y{k}", segment=k, mean=np.r_[rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.01],
                             std=np.array([0.05, 0.05, 0.0, 0.01, 0.01, 0.01]), noise=np.full(3, 0.01)))
             out.append(Accel(name=f"A{k}", segment=k,
@@ -111,7 +112,7 @@ def _case(name: str, calibration: str, seed: int = 0):
     layout = build_layout(body, sensors, options, None)
     X0, P0 = initial_state(layout, options)
     X = X0 + rng.normal(size=X0.shape) * np.sqrt(np.diag(P0)) * 0.7
-    # readings near the prediction: every sensor, then a frame without some of them
+    # a reading for every sensor (random: the comparison needs no fit; a test takes a frame without some of them)
     present = [(i, _reading(s, rng)) for i, s in enumerate(sensors)]
     return layout, X, present, rng
 
