@@ -8,8 +8,7 @@ Hz, ``--seconds`` long, seed 1). Default: all four. For each it prints the frame
 best of three runs, one BLAS thread), then, under the profiler, per frame:
 
 - the parts of the filter's frame: ``measure`` (every evaluation of the readings and their Jacobian), within it
-  the compiled evaluation (estimation/compiled.py: frames of markers, pose sensors, fused orientations and
-  goniometers) and, for other frames,
+  the compiled evaluation (estimation/compiled.py: frames of the built-in sensor types) and, for other frames,
   the forward kinematics and the stacking, the gate (one
   ``measure`` at the prediction, ``H P̃``, each reading's test), the update (``map_update``: its evaluations and its
   algebra), the prediction and the reported stds: calls per frame, inclusive ms per frame;
@@ -37,7 +36,7 @@ G = DATA / "gait2354_walk"
 #: (label, module file suffix, function name): the parts of a frame, as cProfile names them
 PARTS = (
     ("measure (every evaluation)", "estimation/filter.py", "measure"),
-    ("  compiled (markers, poses, orientations)", "estimation/compiled.py", "evaluate"),
+    ("  compiled (the built-in sensors)", "estimation/compiled.py", "evaluate"),
     ("  forward kinematics (other frames)", "model/kinematics.py", "forward"),
     ("  sensors and stacking (other frames)", "estimation/assemble.py", "stack"),
     ("gate (incl. one measure)", "estimation/filter.py", "_gate"),
