@@ -206,61 +206,48 @@ def test_a_non_finite_state_takes_the_array_path():
     assert np.isnan(r).any() and np.isfinite(r).any()
 
 
-@pytest.mark.parametrize("name", ["fullbody", "arm7"])
-def test_the_filter_gives_the_same_estimates_both_ways(monkeypatch, name):
-    """Simulated fullbody (markers) and arm7 (pose sensors), 1 s at 60 Hz, calibration drawn from its priors: the
-    filter with the compiled frames and with the array path; the estimates agree to 1e-8 of their stds (rounding,
-    carried through the LM iterations), the iterations are the same."""
-    from kinefuse.api import estimate
-    from kinefuse.sensors import load_model
-    from kinefuse.sim.simulate import SimOptions, simulate
-
-    model = load_model(name)
-    sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=2))
-    fast = estimate(model, sim.recording).output
-    monkeypatch.setattr(compiled, "ENABLED", False)
-    ref = estimate(model, sim.recording).output
-    assert np.max(np.abs(fast.mean - ref.mean) / ref.std) < 1e-8
-    np.testing.assert_allclose(fast.std, ref.std, rtol=1e-8)
-    np.testing.assert_array_equal(fast.iterations, ref.iterations)
-
-
-def test_the_filter_gives_the_same_estimates_both_ways_with_fused_orientations(monkeypatch):
-    """fullbody with a fused IMU orientation on every segment instead of its markers (rotations 0.05 rad and headings
-    0.1 rad from the prior, 1 s at 60 Hz): the same estimates with the compiled frames and the array path."""
+def _fused_orientations():
+    """fullbody with a fused IMU orientation on every segment instead of its markers (rotations 0.05 rad and
+    headings 0.1 rad from the prior)."""
     import tomllib
     from importlib.resources import files
 
-    from kinefuse.api import estimate
     from kinefuse.sensors import load_model
-    from kinefuse.sim.simulate import SimOptions, simulate
 
     spec = tomllib.loads(files("kinefuse.model.builtin").joinpath("fullbody.toml").read_text())
     spec.pop("estimation", None)
     spec["sensors"] = [{"name": f"{seg['name']}_ori", "type": "orientation", "segment": seg["name"],
                         "rotation_std": 0.05, "heading_std": 0.1, "noise": 0.01} for seg in spec["segments"]]
-    model = load_model(spec)
-    sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=4))
-    fast = estimate(model, sim.recording).output
-    assert compiled.frame_statics(fast.layout, tuple(range(len(model.sensors)))) is not None  # (the kernel's frames)
-    monkeypatch.setattr(compiled, "ENABLED", False)
-    ref = estimate(model, sim.recording).output
-    assert np.max(np.abs(fast.mean - ref.mean) / ref.std) < 1e-8
-    np.testing.assert_allclose(fast.std, ref.std, rtol=1e-8)
-    np.testing.assert_array_equal(fast.iterations, ref.iterations)
+    return load_model(spec)
 
 
-def test_the_filter_gives_the_same_estimates_both_ways_with_inertial_sensors(monkeypatch):
+def _inertial_sensors():
     """fullbody with an accelerometer and a gyroscope per segment instead of its markers (placements 2 cm and
-    rotations 0.05 rad from the prior, gyroscope biases; tests/test_imu_estimation.py's model), 1 s at 60 Hz: the
-    frames read rates, and the estimates are the same with the compiled frames and the array path."""
+    rotations 0.05 rad from the prior, gyroscope biases; tests/test_imu_estimation.py's model): frames with rates."""
+    from test_imu_estimation import fullbody_imus
+
+    return fullbody_imus()
+
+
+def _builtin(name):
+    from kinefuse.sensors import load_model
+
+    return lambda: load_model(name)
+
+
+@pytest.mark.parametrize("make, seed", [(_builtin("fullbody"), 2), (_builtin("arm7"), 2), (_fused_orientations, 4),
+                                        (_inertial_sensors, 5)],
+                         ids=["fullbody", "arm7", "fused-orientations", "inertial-sensors"])
+def test_the_filter_gives_the_same_estimates_both_ways(monkeypatch, make, seed):
+    """Simulated fullbody (markers), arm7 (pose sensors), a fullbody of fused orientations and one of accelerometers
+    and gyroscopes, 1 s at 60 Hz, calibration drawn from its priors: the filter with the compiled frames and with
+    the array path; the estimates agree to 1e-8 of their stds (rounding, carried through the LM iterations), the
+    iterations are the same."""
     from kinefuse.api import estimate
     from kinefuse.sim.simulate import SimOptions, simulate
 
-    from test_imu_estimation import fullbody_imus
-
-    model = fullbody_imus()
-    sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=5))
+    model = make()
+    sim = simulate(model, SimOptions(duration=1.0, rate=60.0, seed=seed))
     fast = estimate(model, sim.recording).output
     assert compiled.frame_statics(fast.layout, tuple(range(len(model.sensors)))) is not None  # (the kernel's frames)
     monkeypatch.setattr(compiled, "ENABLED", False)

@@ -66,19 +66,20 @@ def _get_kernel():
             _kernel = False
             return _kernel
         # (the helpers compiled first: numba resolves the kernel's calls to them when compiling it)
-        global _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet
+        global _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame
         try:
             # (_three_rows inlined: vectorised so; _rodrigues inlined: a marker frame's first call then loads one
             # compiled library from the cache, not two, 0.05-0.1 s of the start-up)
             inline = [numba.njit(cache=True, nogil=True, inline="always")(f) for f in (_three_rows, _rodrigues)]
-            helpers = inline + [numba.njit(cache=True, nogil=True)(f) for f in (_cross_into, _accel_rotation, _jet)]
+            helpers = inline + [numba.njit(cache=True, nogil=True)(f)
+                                for f in (_cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame)]
             kernel = numba.njit(cache=True, nogil=True)(_evaluate)
             inertial = numba.njit(cache=True, nogil=True)(_inertial)
             rates = numba.njit(cache=True, nogil=True)(_kin_rates)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernel = False
             return _kernel
-        _three_rows, _rodrigues, _cross_into, _accel_rotation, _jet = helpers
+        _three_rows, _rodrigues, _cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame = helpers
         _kernel, _inertial_kernel, _rates_kernel = kernel, inertial, rates
     return _kernel
 
@@ -841,14 +842,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
         i0 = yrow[i]
         for a in range(3):
             r[a] = ypar[i, a]
-        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
-        for a in range(3):
-            for b in range(3):
-                Rs[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
-                Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]
-        for a in range(3):  # M = R_sᵀ R_kᵀ
-            for b in range(3):
-                Mk[a, b] = Rs[0, a] * R[k, b, 0] + Rs[1, a] * R[k, b, 1] + Rs[2, a] * R[k, b, 2]
+        _sensor_frame(r, R[k], horner, series_s, Kr, Q, Rs, Jr, Mk)
         for a in range(3):
             yv[a] = Mk[a, 0] * w[k, 0] + Mk[a, 1] * w[k, 1] + Mk[a, 2] * w[k, 2]
             res[i0 + a] = (yz[i, a] - (yv[a] + ypar[i, 3 + a])) / noise[i0 + a]
@@ -861,9 +855,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
                 H[i0 + a, n + c] = (Mk[a, 0] * h[c, 0] + Mk[a, 1] * h[c, 1] + Mk[a, 2] * h[c, 2]) * inv
         if not with_params:
             continue
-        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -yv[2], yv[1]  # [y]x
-        Kr[1, 0], Kr[1, 1], Kr[1, 2] = yv[2], 0.0, -yv[0]
-        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -yv[1], yv[0], 0.0
+        _hat_into(yv, Kr)  # [y]x
         ne = 0
         for o in range(6):
             col = yown[i, o]
@@ -912,14 +904,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
             fv[a] = xddv[a] - gravity[a]
         for a in range(3):
             r[a] = apar[i, 3 + a]
-        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
-        for a in range(3):
-            for b in range(3):
-                Rs[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
-                Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]
-        for a in range(3):
-            for b in range(3):
-                Mk[a, b] = Rs[0, a] * R[k, b, 0] + Rs[1, a] * R[k, b, 1] + Rs[2, a] * R[k, b, 2]
+        _sensor_frame(r, R[k], horner, series_s, Kr, Q, Rs, Jr, Mk)
         for a in range(3):
             yv[a] = Mk[a, 0] * fv[0] + Mk[a, 1] * fv[1] + Mk[a, 2] * fv[2]
             res[i0 + a] = (areading[i, a] - (yv[a] + apar[i, 6 + a])) / noise[i0 + a]
@@ -979,9 +964,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
         for a in range(3):
             for b in range(3):
                 Q[a, b] = Mk[a, 0] * Ok[0, b] + Mk[a, 1] * Ok[1, b] + Mk[a, 2] * Ok[2, b]
-        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -yv[2], yv[1]
-        Kr[1, 0], Kr[1, 1], Kr[1, 2] = yv[2], 0.0, -yv[0]
-        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -yv[1], yv[0], 0.0
+        _hat_into(yv, Kr)  # [M f]x
         for o in range(9):
             col = aown[i, o]
             if col < 0:
@@ -1006,14 +989,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
         gain = bpar[i, 6]
         for a in range(3):
             r[a] = bpar[i, a]
-        A, B, C = _rodrigues(r, horner, series_s, Kr, Q)
-        for a in range(3):
-            for b in range(3):
-                Rs[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
-                Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]
-        for a in range(3):
-            for b in range(3):
-                Mk[a, b] = Rs[0, a] * R[k, b, 0] + Rs[1, a] * R[k, b, 1] + Rs[2, a] * R[k, b, 2]
+        _sensor_frame(r, R[k], horner, series_s, Kr, Q, Rs, Jr, Mk)
         for a in range(3):
             yv[a] = Mk[a, 0] * field[0] + Mk[a, 1] * field[1] + Mk[a, 2] * field[2]
             res[i0 + a] = (breading[i, a] - (gain * yv[a] + bpar[i, 3 + a])) / noise[i0 + a]
@@ -1028,9 +1004,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
                                 * (1.0 / noise[i0 + a]))
         if not with_params:
             continue
-        Kr[0, 0], Kr[0, 1], Kr[0, 2] = 0.0, -yv[2], yv[1]  # [y]x
-        Kr[1, 0], Kr[1, 1], Kr[1, 2] = yv[2], 0.0, -yv[0]
-        Kr[2, 0], Kr[2, 1], Kr[2, 2] = -yv[1], yv[0], 0.0
+        _hat_into(yv, Kr)  # [y]x
         ne = 0
         for o in range(7):
             col = bown[i, o]
@@ -1231,3 +1205,23 @@ def _kin_rates(q, qd, qdd, f1, f2, f3, tf1, tf2, tf3, segs, nslot, slot, coord, 
                     ud[c, a] = y0[a] + f1v[a]
                     udd[c, a] = (z0[a] + z1[a]) + 2 * y1[a] + f2v[a]
     return w, vel, dw, acc, hd, hdd, ud, udd
+
+
+def _hat_into(v, K):
+    """``K = [v]x``."""
+    K[0, 0], K[0, 1], K[0, 2] = 0.0, -v[2], v[1]
+    K[1, 0], K[1, 1], K[1, 2] = v[2], 0.0, -v[0]
+    K[2, 0], K[2, 1], K[2, 2] = -v[1], v[0], 0.0
+
+
+def _sensor_frame(rho, Rk, horner, series_s, Kr, Q, Rs, Jr, Mk):
+    """An inertial sensor's ``M = R_sᵀ R_kᵀ`` (``R_s = exp(ρ)``, ``Rk`` its segment's rotation) and ``Jr(ρ)``
+    into ``Mk`` and ``Jr`` (``Kr``, ``Q``, ``Rs`` scratch)."""
+    A, B, C = _rodrigues(rho, horner, series_s, Kr, Q)
+    for a in range(3):
+        for b in range(3):
+            Rs[a, b] = (1.0 if a == b else 0.0) + A * Kr[a, b] + B * Q[a, b]
+            Jr[a, b] = (1.0 if a == b else 0.0) - B * Kr[a, b] + C * Q[a, b]
+    for a in range(3):
+        for b in range(3):
+            Mk[a, b] = Rs[0, a] * Rk[b, 0] + Rs[1, a] * Rk[b, 1] + Rs[2, a] * Rk[b, 2]
