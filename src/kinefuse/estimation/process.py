@@ -22,6 +22,7 @@ import functools
 
 import numpy as np
 
+from . import dense
 from .layout import StateLayout
 
 
@@ -84,15 +85,18 @@ def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_v
     n = layout.n
     s0, s1, s2 = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
     Xp = predict_rows(layout, X, dt)
+    _, Qj = jerk_blocks(dt, jerk_var)
+    drift = beta_rate if beta_rate is not None and beta_rate.size else None
+    if dense.available():  # (the same floats, in compiled loops)
+        return Xp, dense.predict_covariance(P, n, dt, Qj, 3 * n, drift)
     # A P Aᵀ in place on one copy: A on the rows (the first block first: it reads the others' old values), then
     # on the columns (the same floats as predict_rows twice)
     Pp = P.copy()
     for M in (Pp, Pp.T):
         M[s0] += dt * M[s1] + (dt * dt / 2) * M[s2]
         M[s1] += dt * M[s2]
-    _, Qj = jerk_blocks(dt, jerk_var)
     rows, cols = _jerk_entries(n)
     Pp[rows, cols] += Qj.reshape(-1)  # each coordinate's 3 x 3 block (Qj[a, b, j] at (a n + j, b n + j))
-    if beta_rate is not None and beta_rate.size:
-        Pp[layout.beta, layout.beta] += beta_rate * dt
+    if drift is not None:
+        Pp[layout.beta, layout.beta] += drift * dt
     return Xp, Pp

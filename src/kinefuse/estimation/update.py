@@ -25,6 +25,8 @@ import numpy as np
 from scipy.linalg.blas import dtrsm
 from scipy.linalg.lapack import dpotrf, dpotrs
 
+from . import dense
+
 COST_ROUNDING = 1e-13
 """a step is accepted when ``E_new <= E + COST_ROUNDING * max(E, 1)`` (E's own rounding)"""
 LINEARISATION_TOLERANCE = 1e-2
@@ -244,6 +246,8 @@ def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray) -> tup
     takes it without the copy that ``solve_triangular(L, H P̃)`` makes (half the time at N = 247). ``Bᵀ L⁻¹`` is
     the gain ``P̃ Hᵀ S⁻¹``."""
     Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1)
+    if dense.available():  # (the same floats, without the whole-matrix temporaries)
+        return Bt, dense.symmetrised_difference(P_pred, Bt @ Bt.T)
     P = P_pred - Bt @ Bt.T
     return Bt, (P + P.T) / 2
 
