@@ -601,3 +601,20 @@ def test_map_update_takes_the_callers_products(seed):
             np.testing.assert_array_equal(given.X, own.X)
             np.testing.assert_array_equal(given.P, own.P)
             assert given.nis == own.nis and given.iterations == own.iterations
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_results_gain_factors_give_the_posteriors_P_Ht(seed):
+    """``UpdateResult.gain = (Bᵀ, L)``: ``Bᵀ L⁻¹`` is the posterior's ``P Hᵀ`` (with ``H`` the Jacobian it was
+    computed with), which the filter's held-combination update takes instead of a product with ``P``; on the
+    nonlinear arm, with the posterior at the optimum and at the prediction."""
+    from scipy.linalg import solve_triangular
+
+    prob = Arm(seed)
+    for at_prediction in (False, True):
+        res = map_update(prob.x0, prob.P, prob.measure, covariance_at_prediction=at_prediction,
+                         linearise_last_step=at_prediction)
+        Bt, L = res.gain
+        K = Bt @ solve_triangular(L, np.eye(L.shape[0]), lower=True)
+        # (to the rounding of P = P̃ − BᵀB, whose cancellation P Hᵀ carries: about 1e-9 of the largest entry)
+        np.testing.assert_allclose(K, res.P @ res.H.T, rtol=0, atol=1e-8 * np.abs(K).max())

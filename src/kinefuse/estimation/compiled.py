@@ -100,6 +100,7 @@ class _Kind:
     at: tuple[int, ...]  # (K,) the reading's sensor, as a position in the frame's sensors
     parts: tuple[slice, ...]  # (K,) the part of that sensor's reading it takes
     width: int  # the components of the reading it takes
+    zidx: np.ndarray  # (K * width,) those components' indices in the frame's readings concatenated
 
     def values(self, p: np.ndarray) -> np.ndarray:
         out = self.prior.copy()
@@ -107,9 +108,9 @@ class _Kind:
             out.reshape(-1)[self.flat] = p[self.pidx]
         return out
 
-    def readings(self, present: list[tuple[int, np.ndarray]]) -> np.ndarray:
-        return np.array([present[j][1][sl] for j, sl in zip(self.at, self.parts)],
-                        dtype=np.float64).reshape(-1, self.width)
+    def readings(self, z: np.ndarray) -> np.ndarray:
+        """``(K, width)``: this kind's part of ``z``, the frame's readings concatenated in sensor order."""
+        return z[self.zidx].reshape(-1, self.width)
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,9 +201,9 @@ def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
     off_cols = np.full(3 * S, -1, dtype=np.int64)
     off_cols[np.asarray(params.offset_flat, dtype=np.int64)] = np.arange(len(params.offset_flat))
     own_of = {i: dict(zip(own.tolist(), pidx.tolist())) for i, own, pidx in params.sensor_slices}
-    parts: list[dict[str, list]] = [{f: [] for f in ("key", "rows", "prior", "flat", "pidx", "cols", "at", "parts")}
-                                    for _ in range(6)]
-    start = 0
+    fields = ("key", "rows", "prior", "flat", "pidx", "cols", "at", "parts", "zidx")
+    parts: list[dict[str, list]] = [{f: [] for f in fields} for _ in range(6)]
+    start = zstart = 0
     for j, i in enumerate(sensors):
         s = layout.sensors[i]
         for kind, psl, zsl, row in _TAKES[type(s)]:
@@ -223,14 +224,16 @@ def frame_statics(layout, sensors: tuple[int, ...]) -> tuple | None:
             d["cols"].append(c)
             d["at"].append(j)
             d["parts"].append(zsl)
+            d["zidx"].extend(range(zstart + zsl.start, zstart + zsl.stop))
         start += s.tangent_dim
+        zstart += s.dim
     kinds = []
     for kind, d in enumerate(parts):
         w = _WIDTH[kind]
         ints = lambda a: np.array(a, dtype=np.int64)  # noqa: E731
         kinds.append(_Kind(ints(d["key"]), ints(d["rows"]), np.array(d["prior"], dtype=np.float64).reshape(-1, w),
                            ints(d["flat"]), ints(d["pidx"]), ints(d["cols"]).reshape(-1, w), tuple(d["at"]),
-                           tuple(d["parts"]), _READ[kind]))
+                           tuple(d["parts"]), _READ[kind], ints(d["zidx"])))
     # (every array the kernel takes is writable: numba types a read-only array apart, and would compile the
     # kernel again for it)
     noise = np.concatenate([layout.sensors[i].noise for i in sensors]).astype(np.float64)
@@ -241,7 +244,8 @@ def frame_plan(statics: tuple, present: list[tuple[int, np.ndarray]]) -> FramePl
     """The compiled evaluation's plan of a frame: its :func:`frame_statics` and readings ``present`` (sensor,
     reading), in the order of the sensors the statics were made for."""
     arrays, off_cols, kinds, noise, rates = statics
-    return FramePlan(arrays, off_cols, kinds, noise, tuple(k.readings(present) for k in kinds), rates)
+    z = np.concatenate([z for _, z in present]).astype(np.float64, copy=False)
+    return FramePlan(arrays, off_cols, kinds, noise, tuple(k.readings(z) for k in kinds), rates)
 
 
 def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool

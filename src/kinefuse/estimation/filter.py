@@ -30,6 +30,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dtrsm
 from scipy.special import chdtri  # (scipy.stats would add a second to every start-up)
 from threadpoolctl import threadpool_limits
 
@@ -473,9 +474,9 @@ def run_filter(
             if options.information_at == "optimum" or reinit_now or frame.m == 0:
                 X_lin = res.X
             X, P = res.X, res.P
-            if D.shape[1] and frame.m and frame.use_params:
-                H = res.H
-                D = D - P @ (H.T @ (H @ D + frame.alpha_jacobian(X_lin)))  # (N x g products: g << m)
+            if D.shape[1] and frame.m and frame.use_params:  # D − P Hᵀ (H D + ∂r/∂α), with P Hᵀ = Bᵀ L⁻¹
+                Bt, Lc = res.gain
+                D = D - Bt @ dtrsm(1.0, Lc, res.H @ D + frame.alpha_jacobian(X_lin), lower=1)
             X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
             if block is not None:
                 start, frames, passes = block

@@ -92,6 +92,9 @@ class UpdateResult:
     log: list[dict] = field(default_factory=list)
     H: np.ndarray | None = None  # whitened Jacobian the posterior was computed with
     r: np.ndarray | None = None  # whitened residuals at the optimum
+    # (Bᵀ, L) of the posterior (:func:`woodbury_posterior`, L in its lower triangle): with them the posterior's
+    # P Hᵀ, which is the gain P̃ Hᵀ S⁻¹, is Bᵀ L⁻¹, an N x m product instead of one with the N x N P
+    gain: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def map_update(
@@ -235,8 +238,8 @@ def map_update(
     else:
         HP = H @ P_pred
         L = np.linalg.cholesky(HP @ H.T + np.eye(r.size))
-    _, P = woodbury_posterior(P_pred, HP, L)
-    return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r)
+    Bt, P = woodbury_posterior(P_pred, HP, L)
+    return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r, (Bt, L))
 
 
 def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
