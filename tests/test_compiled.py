@@ -293,3 +293,29 @@ def test_without_a_place_to_cache_the_kernel_every_frame_takes_the_array_path(tm
     model = load_model("arm7")
     ref = estimate(model, simulate(model, SimOptions(duration=0.5, rate=50.0, seed=1)).recording).output
     assert np.max(np.abs(np.load(tmp_path / "mean.npy") - ref.mean) / ref.std) < 1e-8
+
+
+@pytest.mark.parametrize("use_params", [True, False])
+@pytest.mark.parametrize("kinds", [("marker",), ("marker", "goniometer", "pose", "orientation"), None])
+def test_the_frames_columns_hold_every_nonzero_of_its_jacobian(kinds, use_params):
+    """``_Frame.columns`` (the blocks the update's products take, ``update.times_P``): the Jacobian is exactly zero
+    outside them, compiled and on the array path, for frames without rates (markers; every kind but the inertial
+    ones) and with them (every kind); and the blockwise products equal the whole ones to rounding."""
+    from kinefuse.estimation.update import times_Ht, times_P
+
+    layout, X, present, rng = _case("mixed", "all", seed=5)
+    if kinds is not None:
+        present = [(i, z) for i, z in present if layout.sensors[i].kind in kinds]
+    for frame in _frames(layout, present, use_params):
+        _, H = frame.measure(X)
+        outside = np.ones(layout.size, bool)
+        for c in frame.columns:
+            outside[c] = False
+        assert outside.any() == (kinds is not None or not use_params)
+        assert H.any() and not H[:, outside].any()
+        P = rng.normal(size=(layout.size, layout.size))
+        P = P @ P.T
+        HP = times_P(H, P, frame.columns)
+        np.testing.assert_allclose(HP, H @ P, rtol=1e-12, atol=1e-12 * np.abs(H @ P).max())
+        np.testing.assert_allclose(times_Ht(HP, H, frame.columns), HP @ H.T, rtol=1e-12,
+                                   atol=1e-12 * np.abs(HP @ H.T).max())

@@ -45,7 +45,7 @@ from .observability import (coordinate_rank, describe_held, gyroscope_bias_direc
 from .options import EstimationOptions
 from .reparam import reparameterise, rotation_blocks
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
-from .update import map_update
+from .update import map_update, times_P, times_Ht
 
 Progress = Callable[[int, int], None]
 
@@ -161,6 +161,11 @@ class _Frame:
         self.plan, self.noise, self.rates, self.rows, self.by_dim = st.plan, st.noise, st.rates, st.rows, st.by_dim
         self.compiled = None if st.compiled is None else compiled.frame_plan(st.compiled, present)
         self.m = len(st.noise)
+        # the column blocks in which the Jacobian may be nonzero: the coordinates (with the rates and accelerations
+        # where a sensor reads them) and the parameters where they are estimated
+        n = layout.n
+        self.columns = (slice(0, 3 * n if self.rates else n),) + ((layout.beta,) if use_params and layout.nparams
+                                                                 else ())
         self._alpha: dict[bytes, np.ndarray] = {}
         self._anchor: tuple[float, np.ndarray] | None = None  # (w, w times the parameters' columns at the prediction)
 
@@ -423,7 +428,7 @@ def run_filter(
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
                                  covariance_at_prediction=at_prediction, linearise_last_step=at_prediction,
-                                 stop_on_contraction=at_prediction, chord=at_prediction)
+                                 stop_on_contraction=at_prediction, chord=at_prediction, columns=frame.columns)
                 ok = _healthy(res)
                 if ok and reinit_now and screened:
                     res, frame, left_out = _rescreen(layout, X, P, D, res, frame, started, screened, iters,
@@ -591,13 +596,13 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
         H = Hg.copy()
         H[:, L.beta] = 0.0
     with_params = None if full is frame else (r, Hg, full.alpha_jacobian(X))
-    HP = H @ P
+    HP = times_P(H, P, frame.columns)
     gated = {d: g for d, g in frame.by_dim.items() if np.isfinite(gates[d])}  # (all or none: p = 0 is no gate)
     if not gated:  # no gate (outlier_probability = 0)
         return frame, (r, H, HP), [], with_params
     # the blocks of H P Hᵀ: of the whole product, which the update takes over, once the parameters are estimated
-    M = HP @ H.T if full is frame else None
-    HgP = HP if full is frame else Hg @ P
+    M = times_Ht(HP, H, frame.columns) if full is frame else None
+    HgP = HP if full is frame else times_P(Hg, P, full.columns)
     A = None
     if frame.layout.G.shape[1]:
         A = full.alpha_jacobian(X) + (Hg @ D if D is not None and D.shape[1] else 0.0)

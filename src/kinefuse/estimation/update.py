@@ -62,6 +62,28 @@ def _cholesky(S: np.ndarray) -> np.ndarray:
     return c
 
 
+def times_P(H: np.ndarray, P: np.ndarray, columns: tuple[slice, ...] | None = None) -> np.ndarray:
+    """``H P`` with only the column blocks ``columns`` of ``H`` (those that may be nonzero; None: all): a marker
+    frame's Jacobian is zero in the rates' and accelerations' columns (a third of ``fullbody``'s), and so is
+    the product's share of them."""
+    if columns is None:
+        return H @ P
+    out = H[:, columns[0]] @ P[columns[0]]
+    for c in columns[1:]:
+        out += H[:, c] @ P[c]
+    return out
+
+
+def times_Ht(A: np.ndarray, H: np.ndarray, columns: tuple[slice, ...] | None = None) -> np.ndarray:
+    """``A Hᵀ`` with only the column blocks ``columns`` of ``H`` (as :func:`times_P`)."""
+    if columns is None:
+        return A @ H.T
+    out = A[:, columns[0]] @ H[:, columns[0]].T
+    for c in columns[1:]:
+        out += A[:, c] @ H[:, c].T
+    return out
+
+
 def _cho_solve(c: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``S⁻¹ b`` from :func:`_cholesky`'s factor (LAPACK dpotrs)."""
     return dpotrs(c, b, lower=1)[0]
@@ -102,9 +124,11 @@ def map_update(
     step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
     linearise_last_step: bool = False, stop_on_contraction: bool = False, chord: bool = False,
+    columns: tuple[slice, ...] | None = None,
 ) -> UpdateResult:
     """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item and
-    ``H P̃ Hᵀ`` as a fourth. ``covariance_at_prediction``: evaluate
+    ``H P̃ Hᵀ`` as a fourth. ``columns``: the column blocks in which ``measure``'s Jacobians may be nonzero (the
+    products with them take only those, :func:`times_P`; None: all). ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``).
 
@@ -143,10 +167,10 @@ def map_update(
     x = X_pred.copy()
     y = np.zeros_like(X_pred)
     H0 = H
-    HP = initial[2] if initial is not None and len(initial) > 2 else H @ P_pred
+    HP = initial[2] if initial is not None and len(initial) > 2 else times_P(H, P_pred, columns)
     HP0 = HP
     # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
-    M = initial[3] if initial is not None and len(initial) > 3 else HP @ H.T
+    M = initial[3] if initial is not None and len(initial) > 3 else times_Ht(HP, H, columns)
     S0 = M.copy()
     S0.flat[:: r.size + 1] += 1.0  # (+ I)
     if not np.isfinite(S0).all():  # (checked once: every later matrix is built from this one's input)
@@ -170,8 +194,8 @@ def map_update(
         # chord: keep the step matrix while the last evaluated step was near-linear (H moved little over it)
         keep = chord and not rejected and curvature is not None and curvature * last_step < CHORD_NONLINEARITY
         if Hs is not H and not keep:
-            HP = H @ P_pred
-            M = HP @ H.T
+            HP = times_P(H, P_pred, columns)
+            M = times_Ht(HP, H, columns)
             Hs = H
         S = M / a
         S.flat[:: r.size + 1] += 1.0  # (+ I)
@@ -236,8 +260,8 @@ def map_update(
         H, HP = H0, HP0
         L = c0  # the factor of S = H P̃ Hᵀ + I at the prediction, computed above (its lower triangle)
     else:
-        HP = H @ P_pred
-        L = np.linalg.cholesky(HP @ H.T + np.eye(r.size))
+        HP = times_P(H, P_pred, columns)
+        L = np.linalg.cholesky(times_Ht(HP, H, columns) + np.eye(r.size))
     Bt, P = woodbury_posterior(P_pred, HP, L)
     return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r, (Bt, L))
 
