@@ -1,6 +1,7 @@
 """The compiled dense covariance operations (estimation/dense.py) give the array forms' floats, bit for bit: the
 prediction ``A P Aᵀ + Q`` and the posterior's symmetrised difference, on the built-in fullbody's layout (the
-size they are for) and on a layout whose drift is a full matrix; and the filter's output is the same both ways."""
+size they are for) and on a layout whose drift is a full matrix; the parameters' variances over ``T``'s
+nonzeros equal the dense products to rounding; and the filter's output is the same both ways."""
 
 from __future__ import annotations
 
@@ -75,11 +76,25 @@ def test_posterior_is_the_array_forms_floats(monkeypatch, N, m):
 
 
 def test_the_filter_is_the_same_both_ways(monkeypatch):
-    """fullbody from markers, 0.3 s, with only these two operations switched (the readings' compiled evaluation
-    on both times): the estimates and stds are identical."""
+    """fullbody from markers, 0.3 s, with only these operations switched (the readings' compiled evaluation on
+    both times): the estimates are identical, and the stds too but for the rounding of the parameters'
+    variances (:func:`dense.quadratic_diag` sums over ``T``'s nonzeros, in another order)."""
     model = load_model("fullbody")
     sim = simulate(model, SimOptions(duration=0.3, rate=100, seed=2))
     a = estimate(model, sim.recording).output
     monkeypatch.setattr(dense, "available", lambda: False)
     b = estimate(model, sim.recording).output
-    assert np.array_equal(a.mean, b.mean) and np.array_equal(a.std, b.std)
+    assert np.array_equal(a.mean, b.mean)
+    n3 = 3 * a.layout.n
+    assert np.array_equal(a.std[:, :n3], b.std[:, :n3])
+    np.testing.assert_allclose(a.std, b.std, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("name", ["fullbody", "arm7"])
+def test_quadratic_diag_is_the_dense_products(name):
+    model = load_model(name)
+    L = build_layout(model.body, model.sensors, EstimationOptions())
+    P = _spd(np.random.default_rng(7), L.size)
+    Pb = P[L.beta, L.beta]
+    np.testing.assert_allclose(dense.quadratic_diag(L.T_rows, P, 3 * L.n), np.sum((L.T @ Pb) * L.T, axis=1),
+                               rtol=1e-12, atol=0)

@@ -178,7 +178,10 @@ def test_only_the_estimated_lines_change(case, tmp_path):
         assert tag in a and a.split(tag)[0] == b.split(tag)[0], (a, b)  # same element, same indentation
     osim = read_osim(source)
     joints = {s.split(".")[0] for s in res.output.layout.params.names if ".offset." in s}
-    markers = {s.split(".")[0] for s in res.output.layout.params.names if ".position." in s}
+    # (the estimated placements of markers with a reading in the trial: one without any keeps its prior exactly,
+    # as its parameters are all held, and its line is the original's)
+    markers = {s.split(".")[0] for s in res.output.layout.params.names if ".position." in s
+               and res.output.residual_count.get(s.split(".")[0], 0)}
     assert sum(b"<translation>" in a for a, _ in changed) == len(joints)
     assert sum(b"<location>" in a for a, _ in changed) == len(markers) <= len(osim.markers)
 

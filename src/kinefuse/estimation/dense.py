@@ -1,12 +1,15 @@
-"""Two of a filter frame's dense covariance operations in compiled loops (numba), with the same floats as their
-array forms: the prediction ``A P Aᵀ + Q`` (:func:`.process.predict`) and the symmetrised posterior
-``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B`` (:func:`.update.woodbury_posterior`).
+"""Three of a filter frame's dense covariance operations in compiled loops (numba). Two with the same floats as
+their array forms: the prediction ``A P Aᵀ + Q`` (:func:`.process.predict`) and the symmetrised posterior
+``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B`` (:func:`.update.woodbury_posterior`); and the reported
+parameters' variances ``diag(T P_ββ Tᵀ)`` over the nonzeros of the block-sparse ``T``
+(:func:`quadratic_diag`).
 
-Both are a few passes over an ``N x N`` matrix, which numpy makes as several whole-matrix temporaries, some of
-them over strided (transposed or column) views: at ``N = 247`` (the built-in ``fullbody``) they were 0.2 and
-0.15 ms of a 2.9 ms frame (``bench/profile_frame.py``), against about 0.03 ms each here. Every entry is computed
-by the same floating-point operations, in the same order, as the array form (numba does not contract ``a b + c``
-into a fused multiply-add unless asked), so the results are identical, bit for bit (``tests/test_dense.py``).
+The first two are a few passes over an ``N x N`` matrix, which numpy makes as several whole-matrix temporaries,
+some of them over strided (transposed or column) views: at ``N = 247`` (the built-in ``fullbody``) they were 0.2
+and 0.15 ms of a 2.9 ms frame (``bench/profile_frame.py``), against about 0.03 ms each here. Every entry is
+computed by the same floating-point operations, in the same order, as the array form (numba does not contract
+``a b + c`` into a fused multiply-add unless asked), so the results are identical, bit for bit
+(``tests/test_dense.py``). The third takes about 35 000 of the dense product's 2.8 million multiply-adds there.
 
 The array forms stay the reference and the fallback: without numba, where numba cannot cache machine code, and
 with ``compiled.ENABLED`` false (``KINEFUSE_COMPILED=0``).
@@ -18,7 +21,8 @@ import numpy as np
 
 from . import compiled
 
-_kernels = None  # (predict, symmetrised difference) once built; False without numba or a cache locator
+#: (predict, symmetrised difference, quadratic diagonal) once built; False without numba or a cache locator
+_kernels = None
 
 
 def _get():
@@ -30,8 +34,7 @@ def _get():
             _kernels = False
             return _kernels
         try:
-            _kernels = (numba.njit(cache=True, nogil=True)(_predict_cov),
-                        numba.njit(cache=True, nogil=True)(_sym_sub))
+            _kernels = tuple(numba.njit(cache=True, nogil=True)(f) for f in (_predict_cov, _sym_sub, _quad_diag))
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernels = False
     return _kernels
@@ -58,6 +61,16 @@ def symmetrised_difference(A: np.ndarray, G: np.ndarray) -> np.ndarray:
     """``(A − G + (A − G)ᵀ) / 2`` in a new array."""
     out = np.empty(A.shape)
     _get()[1](np.ascontiguousarray(A), np.ascontiguousarray(G), out)
+    return out
+
+
+def quadratic_diag(rows: tuple[np.ndarray, np.ndarray, np.ndarray], P: np.ndarray, b0: int) -> np.ndarray:
+    """``diag(T P_ββ Tᵀ)`` (the reported parameters' variances less the held combinations'), ``T`` given by its
+    nonzeros ``rows`` (:attr:`.layout.StateLayout.T_rows`) and ``P_ββ`` the block of ``P`` from state ``b0``
+    on: ``Σ_a Σ_b T_ia P_ab T_ib`` over row ``i``'s nonzeros only (rounding apart from the dense product's)."""
+    indptr, indices, data = rows
+    out = np.empty(len(indptr) - 1)
+    _get()[2](indptr, indices, data, np.ascontiguousarray(P), b0, out)
     return out
 
 
@@ -95,3 +108,15 @@ def _sym_sub(A, G, out):
             v = ((A[i, j] - G[i, j]) + (A[j, i] - G[j, i])) / 2
             out[i, j] = v
             out[j, i] = v
+
+
+def _quad_diag(indptr, indices, data, P, b0, out):
+    for i in range(len(indptr) - 1):
+        s = 0.0
+        for a in range(indptr[i], indptr[i + 1]):
+            ja = b0 + indices[a]
+            t = 0.0
+            for b in range(indptr[i], indptr[i + 1]):
+                t += P[ja, b0 + indices[b]] * data[b]
+            s += data[a] * t
+        out[i] = s

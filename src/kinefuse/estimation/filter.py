@@ -37,11 +37,11 @@ from threadpoolctl import threadpool_limits
 from ..model.body import Body
 from ..model.kinematics import forward
 from ..sensors.base import FrameState, Sensor
-from . import compiled
+from . import compiled, dense
 from .assemble import StackPlan, stack, stack_plan
 from .layout import StateLayout, build_params
-from .observability import (coordinate_rank, describe_held, gyroscope_bias_directions, release_by_dynamics,
-                            unobservable_basis)
+from .observability import (block_bases, coordinate_rank, describe_held, gyroscope_bias_directions,
+                            release_by_dynamics, unobservable_basis)
 from .options import EstimationOptions
 from .reparam import reparameterise, rotation_blocks
 from .process import beta_drift_rate, jerk_variances, predict, predict_rows
@@ -116,6 +116,7 @@ def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOpt
         desc = [d.replace("; it is held at its prior", "; it is estimated all the same (hold_unobservable = false)")
                 for d in desc]
         N, G = np.eye(m), np.zeros((m, 0))
+    N, G = block_bases(N, G)
     return StateLayout(body, sensors, params, N, G, tuple(desc), rank)
 
 
@@ -560,10 +561,14 @@ def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mea
     if len(layout.params.names):
         Tm = layout.T
         beta = X[layout.beta]
-        Pb = P[layout.beta, layout.beta]
         mean[n3:] = layout.parameters(beta)
         E = Tm @ D[layout.beta] + layout.T_alpha
-        std[n3:] = np.sqrt(np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1))
+        if dense.available():  # diag(T P_ββ Tᵀ) over T's nonzeros (block-sparse: observability.block_bases)
+            var = dense.quadratic_diag(layout.T_rows, P, n3)
+        else:
+            Pb = P[layout.beta, layout.beta]
+            var = np.sum((Tm @ Pb) * Tm, axis=1)
+        std[n3:] = np.sqrt(var + np.sum(E**2, 1))
     if balls:  # every ball's 3 x 3 block in one gather
         idx = np.array(list(balls.values()))  # (B, 3)
         Di = D[idx]  # (B, 3, g)

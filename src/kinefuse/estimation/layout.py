@@ -91,6 +91,15 @@ class StateLayout:
         return self.params.whiten(self.N)
 
     @cached_property
+    def T_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:attr:`T`'s nonzeros by rows, ``(indptr, indices, data)`` as a CSR matrix has them."""
+        T = self.T
+        nz = T != 0
+        indptr = np.r_[0, np.cumsum(nz.sum(1))].astype(np.int64)
+        rows, cols = np.nonzero(nz)
+        return indptr, cols.astype(np.int64), np.ascontiguousarray(T[rows, cols], dtype=np.float64)
+
+    @cached_property
     def T_alpha(self) -> np.ndarray:
         """``∂p/∂α = diag(σ_p) G`` (``m_p × g``): how the held combinations would move the parameters, per
         standard deviation of theirs (``diag(σ_p) G C`` with an :attr:`alpha_factor` ``C``)."""

@@ -84,6 +84,39 @@ def unobservable_basis(body: Body, sensors: tuple[Sensor, ...], params: ParamInd
     return N, G, describe_held(params, sensors, G, seen)
 
 
+def block_bases(N: np.ndarray, G: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal bases of the same two complementary subspaces as ``(N, G)``, block-sparse: the parameters fall
+    into groups that no held combination crosses (the connected components of the projector ``G Gᵀ``'s entries
+    above ``tol``: on ``fullbody`` 65 groups of its 159 parameters, the largest 30, a segment's offsets and its
+    markers), and each group gets its own basis of the held and the estimated combinations within it (a
+    parameter no held combination touches is its own group: a unit vector). The eigenvectors of
+    :func:`unobservable_basis` mix every parameter; these leave the filter's estimate the same (``β`` turns by
+    an orthogonal matrix, under which the update, the prior ``N(0, I)`` and the drift ``Nᵀ Q N`` are
+    equivariant) and make ``∂p/∂β`` about 8 % nonzero there, which the reported stds use
+    (:func:`.dense.quadratic_diag`). Returns ``(N, G)`` unchanged where the projector's groups do not split
+    cleanly (a group's eigenvalues not within ``1e-6`` of 0 or 1)."""
+    from scipy.sparse.csgraph import connected_components
+
+    m, g = G.shape
+    Pi = G @ G.T
+    count, label = connected_components(np.abs(Pi) > tol, directed=False)
+    Nb, Gb = np.zeros((m, m - g)), np.zeros((m, g))
+    a = b = 0
+    for c in range(count):  # (components in the order of their first parameter)
+        idx = np.flatnonzero(label == c)
+        w, V = np.linalg.eigh(Pi[np.ix_(idx, idx)])
+        held = w > 0.5
+        if np.any(np.minimum(np.abs(w), np.abs(w - 1.0)) > 1e-6) or a + np.sum(~held) > m - g \
+                or b + np.sum(held) > g:
+            return N, G
+        Nb[idx, a:a + np.sum(~held)] = V[:, ~held]
+        Gb[idx, b:b + np.sum(held)] = V[:, held]
+        a, b = a + int(np.sum(~held)), b + int(np.sum(held))
+    if a != m - g or b != g:
+        return N, G
+    return Nb, Gb
+
+
 def _poly(tau: np.ndarray, degree: int, half: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Monomials ``tau**d`` (d = 0..degree) at ``tau = t / half`` and their first and second time derivatives."""
     d = np.arange(degree + 1)
