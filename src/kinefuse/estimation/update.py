@@ -35,6 +35,11 @@ extrapolated from the last evaluated step (``e' = e (s'/s)²``, ``e = |r(x + δ)
 length ``s``; cost error ``2 |r − H δ'| e' + e'²``), is below this (chi-square units) and below half the
 decrease ``E − E_lin`` that the linearisation promises (so that the evaluation would have accepted the step)"""
 
+REJECTION_DAMPING = 1e-3
+"""the damping ``λ`` after a rejected step when it was 0 (``lambda0 = 0``, the default: the first step is
+Gauss-Newton's, from the prediction the Kalman filter's update, and so are the steps after it until one is
+rejected); a ``λ > 0`` is multiplied by 10 on a rejection and divided by 10 (down to 1e-9) on an acceptance"""
+
 CONTRACTION = 0.5
 """``stop_on_contraction``: a step may also be the last when it is below this fraction of the step before it and
 the step after it, extrapolated by their ratio (``s² / s_last``), is below ``step_tolerance``"""
@@ -121,7 +126,7 @@ class UpdateResult:
 
 def map_update(
     X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, max_iterations: int = 10,
-    step_tolerance: float = 0.1, lambda0: float = 1e-3, keep_log: bool = False,
+    step_tolerance: float = 0.1, lambda0: float = 0.0, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
     linearise_last_step: bool = False, stop_on_contraction: bool = False, chord: bool = False,
     columns: tuple[slice, ...] | None = None,
@@ -176,6 +181,7 @@ def map_update(
     if not np.isfinite(S0).all():  # (checked once: every later matrix is built from this one's input)
         raise ValueError("array must not contain infs or NaNs")
     c0 = _cholesky(S0)
+    M0 = M  # (a step with λ = 0 and the prediction's step matrix takes c0 itself: S = M0 + I)
     nis = float(r @ _cho_solve(c0, r))
     innovation, S_diag = r.copy(), np.diag(S0).copy()
     cost = float(r @ r)
@@ -197,13 +203,16 @@ def map_update(
             HP = times_P(H, P_pred, columns)
             M = times_Ht(HP, H, columns)
             Hs = H
-        S = M / a
-        S.flat[:: r.size + 1] += 1.0  # (+ I)
-        try:
-            cS = _cholesky(S)
-        except np.linalg.LinAlgError:
-            status = Status.STALLED
-            break
+        if lam == 0.0 and M is M0:
+            cS = c0
+        else:
+            S = M / a
+            S.flat[:: r.size + 1] += 1.0  # (+ I)
+            try:
+                cS = _cholesky(S)
+            except np.linalg.LinAlgError:
+                status = Status.STALLED
+                break
         HPg = HP @ g
         t = _cho_solve(cS, HPg) / a
         dy = (g - Hs.T @ t) / a
@@ -248,9 +257,9 @@ def map_update(
             if step * (1.0 + lam) < step_tolerance or not measured:
                 status = Status.CONVERGED
                 break
-            lam = max(lam / 10, 1e-9)
+            lam = max(lam / 10, 1e-9) if lam > 0 else 0.0
         else:
-            lam *= 10
+            lam = lam * 10 if lam > 0 else REJECTION_DAMPING
             rejected = True
             if lam > 1e8:
                 status = Status.STALLED
