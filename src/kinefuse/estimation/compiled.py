@@ -277,12 +277,12 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
           else (np.zeros(0),) * 4)
     f0, f1, f2, f3 = (np.zeros(len(bp.coord)) if v is None else np.array(v, dtype=np.float64) for v in f)
     tf0, tf1, tf2, tf3 = (np.zeros(len(bp.tr_coord)) if v is None else np.array(v, dtype=np.float64) for v in tf)
-    TT = _param_map(L)
+    TT, rows = _param_map(L)
     out = _kernel(np.array(q, dtype=np.float64), offsets.reshape(-1, 3), f0, f1, tf0, tf1, *plan.body, plan.off_cols,
                   pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
                   rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, np.array(L.body.up, dtype=np.float64),
                   gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
-                  plan.noise, TT, L.nparams, L.size, bool(with_params and L.nparams))
+                  plan.noise, TT, *rows, L.nparams, L.size, bool(with_params and L.nparams))
     res, H, Ha = out[:3]
     if rates:  # inertial sensors and magnetometers (compiled apart: frames without them do not wait for them)
         R, RP, RL, p, dvec, h, u, sv = out[3:]
@@ -301,7 +301,7 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
                          acs.key, acs.rows, acs.values(p_vec), acs.cols, acz,
                          mgs.key, mgs.rows, mgs.values(p_vec), mgs.cols, mgz,
                          np.zeros(3) if L.body.magnetic_field is None else np.array(L.body.magnetic_field, float),
-                         plan.noise, TT, L.nparams, bool(with_params and L.nparams))
+                         plan.noise, TT, *rows, L.nparams, bool(with_params and L.nparams))
     return res, H, Ha
 
 
@@ -316,11 +316,17 @@ def prepare(layout) -> None:
         evaluate(frame_plan(statics, present), layout, np.zeros(layout.size), True)
 
 
-def _param_map(layout) -> np.ndarray:
-    """``[T | T_α]`` (``m_p x (r + g)``, C order; cached on the layout): ``∂p/∂β`` and ``∂p/∂α``."""
+def _param_map(layout) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``[T | T_α]`` (``m_p x (r + g)``, C order; cached on the layout): ``∂p/∂β`` and ``∂p/∂α``, and its
+    nonzeros by rows ``(indptr, indices, data)``, which the kernels sum over (``T`` is block-sparse:
+    :func:`.observability.block_bases`)."""
     out = layout.__dict__.get("_compiled_param_map")
     if out is None:
-        out = np.ascontiguousarray(np.hstack([layout.T, layout.T_alpha]), dtype=np.float64)
+        TT = np.ascontiguousarray(np.hstack([layout.T, layout.T_alpha]), dtype=np.float64)
+        nz = TT != 0
+        rows, cols = np.nonzero(nz)
+        out = (TT, (np.r_[0, np.cumsum(nz.sum(1))].astype(np.int64), cols.astype(np.int64),
+                    np.ascontiguousarray(TT[rows, cols])))
         layout.__dict__["_compiled_param_map"] = out
     return out
 
@@ -331,7 +337,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
               tr_segs, tr_const, tr_row, tr_coord, tr_axis, free_segs, free_first, free_trans, is_free,
               parents, frame_R, ident, coord_segment, chain_coords, chain_segments,
               off_cols, mseg, mrow, mpos, own_cols, z, rseg, rrow, rrho, rown, rq, up,
-              gcoord, grow, gpar, gown_cols, gz, noise, TT, nbeta, N, with_params):
+              gcoord, grow, gpar, gown_cols, gz, noise, TT, tptr, tidx, tval, nbeta, N, with_params):
     """The kernel, compiled by numba (see the module docstring); the formulas and their order are those of
     :mod:`..model.jointplan`, :func:`..model.kinematics._assemble`, :meth:`..sensors.marker.Marker.evaluate_many`,
     :meth:`..sensors.pose.Pose._linearise`, :meth:`..sensors.orientation.Orientation.jacobian`
@@ -528,7 +534,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             for a in range(3):
                 evals[a, ne] = R[k, a, o] * (1.0 / noise[mrow[i] + a])
             ne += 1
-        _three_rows(H, Ha, mrow[i], ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
+        _three_rows(H, Ha, mrow[i], ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2)
     # the rotations: R_pred = Rv(ψ) R_k exp(ρ) (Rv a turn by the heading ψ about the vertical; a pose sensor's
     # ψ is 0), r = log(conj(q_pred) ⊗ q_meas) / σ; ∂/∂θ_c = Jl(r)⁻¹ R_predᵀ Rv h_c on the chain of k;
     # ∂/∂ρ = Jl(r)⁻¹ Jr(ρ), ∂/∂ψ = Jl(r)⁻¹ R_predᵀ up
@@ -651,7 +657,7 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             ne += 1
         if ne == 0:
             continue
-        _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
+        _three_rows(H, Ha, i0, ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2)
     # the goniometers: reading gain θ_c + bias; ∂/∂θ_c = gain, ∂/∂gain = θ_c, ∂/∂bias = 1
     for i in range(grow.shape[0]):
         j = grow[i]
@@ -666,9 +672,8 @@ def _evaluate(q, offsets, f0, f1, tf0, tf1,
             col = gown_cols[i, o]
             if col >= 0:
                 v = (q[c] if o == 0 else 1.0) * (1.0 / noise[j])
-                trow = TT[col]
-                for jj in range(width):
-                    acc0[jj] += v * trow[jj]
+                for k in range(tptr[col], tptr[col + 1]):
+                    acc0[tidx[k]] += v * tval[k]
         for jj in range(nbeta):
             H[j, c0 + jj] = acc0[jj]
         for jj in range(nbeta, width):
@@ -703,21 +708,23 @@ def _rodrigues(r, horner, series_s, Kr, Q):
     return A, B, C
 
 
-def _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2):
+def _three_rows(H, Ha, i0, ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2):
     """Rows ``i0 .. i0 + 2`` of ``H``'s parameter columns (from ``c0``) and of ``H_α``: ``∂r/∂p [T | T_α]`` for a
-    reading whose ``∂r/∂p`` has the ``ne`` nonzero columns ``ecol`` with the values ``evals`` (3 x ne). Summed
-    into the local rows ``acc*`` first (inlined: which the compiler vectorises; sums into ``H`` itself it cannot,
-    not knowing that ``H`` and ``T`` are apart: 0.21 against 0.065 ms per gait2354 evaluation)."""
+    reading whose ``∂r/∂p`` has the ``ne`` nonzero columns ``ecol`` with the values ``evals`` (3 x ne), over the
+    nonzeros of those rows of ``[T | T_α]`` (``tptr, tidx, tval``, by rows as a CSR matrix has them; ``TT`` gives
+    the width). Summed into the local rows ``acc*`` first (inlined; sums into ``H`` itself were 0.21 against 0.065
+    ms per gait2354 evaluation when the rows were dense, the compiler not knowing that ``H`` and ``T`` are apart)."""
     width = TT.shape[1]
     for j in range(width):
         acc0[j] = 0.0
         acc1[j] = 0.0
         acc2[j] = 0.0
     for e in range(ne):
-        trow = TT[ecol[e]]
+        row = ecol[e]
         v0, v1, v2 = evals[0, e], evals[1, e], evals[2, e]
-        for j in range(width):
-            t_j = trow[j]
+        for k in range(tptr[row], tptr[row + 1]):  # (the row's nonzeros only: T is block-sparse)
+            j = tidx[k]
+            t_j = tval[k]
             acc0[j] += v0 * t_j
             acc1[j] += v1 * t_j
             acc2[j] += v2 * t_j
@@ -812,7 +819,8 @@ def _jet(r, rd, rdd, B0, C0, horner, series_s, K0, Q0, K1, K2, Q1, Q2, J0, J1, J
 
 def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_coords, chain_segments, coord_segment,
               parents, off_cols, horner, series_s, gravity, ycoord_seg, yrow, ypar, yown, yz,
-              aseg, arow, apar, aown, areading, bseg, brow, bpar, bown, breading, field, noise, TT, nbeta, with_params):
+              aseg, arow, apar, aown, areading, bseg, brow, bpar, bown, breading, field, noise, TT, tptr, tidx, tval,
+              nbeta, with_params):
     """The rows of a frame's gyroscopes, accelerometers and magnetometers, into ``res``, ``H`` and ``H_α`` (from
     the kinematics of :func:`_evaluate` and :func:`_kin_rates`): compiled apart, so that frames without them do not
     wait for it."""
@@ -874,7 +882,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
                 evals[a, ne] = val * (1.0 / noise[i0 + a])
             ne += 1
         if ne:
-            _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
+            _three_rows(H, Ha, i0, ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2)
     # the accelerometers: reading M (ẍ − g) + bias, x = p_k + R_k s (kinematics.point and point_jacobian,
     # sensors.accel.Accel.jacobian)
     xdv = np.empty(3)
@@ -984,7 +992,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
                 evals[a, ne] = val * (1.0 / noise[i0 + a])
             ne += 1
         if ne:
-            _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
+            _three_rows(H, Ha, i0, ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2)
     # the magnetometers: reading gain y + bias, y = M m (M = R_sᵀ R_kᵀ, m the field); ∂/∂θ_c = −gain M (h_c × m)
     # on the chain; ∂/∂ρ = gain [y]x Jr(ρ), ∂/∂bias = I, ∂/∂gain = y
     for i in range(bseg.shape[0]):
@@ -1025,7 +1033,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
                 evals[a, ne] = val * (1.0 / noise[i0 + a])
             ne += 1
         if ne:
-            _three_rows(H, Ha, i0, ecol, evals, ne, TT, nbeta, c0, acc0, acc1, acc2)
+            _three_rows(H, Ha, i0, ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2)
 
 def _kin_rates(q, qd, qdd, f1, f2, f3, tf1, tf2, tf3, segs, nslot, slot, coord, ex_segs, ex_index, ex_coord,
                ex_joint, ex_comp, horner, series_s, tr_segs, tr_row, tr_coord, tr_axis, free_segs, free_first,
