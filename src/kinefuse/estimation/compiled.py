@@ -259,7 +259,7 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
     q, beta = X[:n], X[3 * n:]
     pm = L.params.mean
     p_vec = pm + L.T @ beta if L.nparams else pm
-    offsets = L.body.offsets.reshape(-1).copy()
+    offsets = _prior_offsets(L.body).copy()
     offsets[L.params.offset_flat] = p_vec[: len(L.params.offset_flat)]
     if not math.isfinite(q.sum() + offsets.sum()):
         return None
@@ -314,6 +314,15 @@ def prepare(layout) -> None:
         present = [(i, {3: np.zeros(3), 7: np.r_[np.zeros(3), 1.0, np.zeros(3)], 4: np.r_[1.0, np.zeros(3)],
                         1: np.zeros(1)}[layout.sensors[i].dim]) for i in ids]
         evaluate(frame_plan(statics, present), layout, np.zeros(layout.size), True)
+
+
+def _prior_offsets(body) -> np.ndarray:
+    """``body.offsets`` flattened (cached on the body: the property builds it from the segments each time)."""
+    out = body.__dict__.get("_compiled_offsets")
+    if out is None:
+        out = np.array(body.offsets, dtype=np.float64).reshape(-1)
+        object.__setattr__(body, "_compiled_offsets", out)
+    return out
 
 
 def _param_map(layout) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:

@@ -480,9 +480,10 @@ def run_filter(
             if options.information_at == "optimum" or reinit_now or frame.m == 0:
                 X_lin = res.X
             X, P = res.X, res.P
-            if D.shape[1] and frame.m and frame.use_params:  # D − P Hᵀ (H D + ∂r/∂α), with P Hᵀ = Bᵀ L⁻¹
+            if D.shape[1] and frame.m and frame.use_params:  # D − P Hᵀ (H D + ∂r/∂α); P Hᵀ = Bᵀ L⁻¹
                 Bt, Lc = res.gain
-                D = D - Bt @ dtrsm(1.0, Lc, res.H @ D + frame.alpha_jacobian(X_lin), lower=1)
+                A = times_P(res.H, D, frame.columns) + frame.alpha_jacobian(X_lin)
+                D = D - Bt @ dtrsm(1.0, Lc, A, lower=1)
             X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
             if block is not None:
                 start, frames, passes = block
@@ -610,7 +611,7 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
     HgP = HP if full is frame else times_P(Hg, P, full.columns)
     A = None
     if frame.layout.G.shape[1]:
-        A = full.alpha_jacobian(X) + (Hg @ D if D is not None and D.shape[1] else 0.0)
+        A = full.alpha_jacobian(X) + (times_P(Hg, D, full.columns) if D is not None and D.shape[1] else 0.0)
     dropped: list[int] = []
     for d, (sensors, idx) in gated.items():  # every sensor of one dimension in one batch; idx: (k, d) rows
         if M is not None:
@@ -707,7 +708,7 @@ def _from_prior(layout: StateLayout, present: list[tuple[int, np.ndarray]], star
 
 def _healthy(res) -> bool:
     """An LM result whose covariance diagonal is positive and whose estimate is finite."""
-    return bool(np.all(np.diag(res.P) > 0) and np.all(np.isfinite(res.X)))
+    return bool((res.P.size == 0 or res.P.diagonal().min() > 0) and np.isfinite(res.X).all())
 
 
 def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):
