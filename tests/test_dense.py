@@ -1,7 +1,7 @@
 """The compiled dense covariance operations (estimation/dense.py) give the array forms' floats, bit for bit: the
 prediction ``A P Aᵀ + Q`` and the posterior's symmetrised difference, on the built-in fullbody's layout (the
-size they are for) and on a layout whose drift is a full matrix; the parameters' variances over ``T``'s
-nonzeros equal the dense products to rounding; and the filter's output is the same both ways."""
+size they are for) and on a layout whose drift is a full matrix; a frame's report over ``T``'s nonzeros is the
+array form's to rounding; and the filter's output is the same both ways."""
 
 from __future__ import annotations
 
@@ -77,24 +77,42 @@ def test_posterior_is_the_array_forms_floats(monkeypatch, N, m):
 
 def test_the_filter_is_the_same_both_ways(monkeypatch):
     """fullbody from markers, 0.3 s, with only these operations switched (the readings' compiled evaluation on
-    both times): the estimates are identical, and the stds too but for the rounding of the parameters'
-    variances (:func:`dense.quadratic_diag` sums over ``T``'s nonzeros, in another order)."""
+    both times): the estimates of the states are identical, and the reported parameters and every std the same
+    but for rounding (:func:`dense.report_rows` sums in another order)."""
     model = load_model("fullbody")
     sim = simulate(model, SimOptions(duration=0.3, rate=100, seed=2))
     a = estimate(model, sim.recording).output
     monkeypatch.setattr(dense, "available", lambda: False)
     b = estimate(model, sim.recording).output
-    assert np.array_equal(a.mean, b.mean)
     n3 = 3 * a.layout.n
-    assert np.array_equal(a.std[:, :n3], b.std[:, :n3])
+    assert np.array_equal(a.mean[:, :n3], b.mean[:, :n3])
+    np.testing.assert_allclose(a.mean, b.mean, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(a.std, b.std, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("name", ["fullbody", "arm7"])
-def test_quadratic_diag_is_the_dense_products(name):
+def test_report_rows_is_the_array_form(monkeypatch, name):
+    """One frame's reported values and stds (and the ball joints' covariances) both ways, at a random state,
+    covariance and held-combination sensitivity."""
+    from kinefuse.estimation.filter import ball_blocks, report
+
     model = load_model(name)
     L = build_layout(model.body, model.sensors, EstimationOptions())
-    P = _spd(np.random.default_rng(7), L.size)
-    Pb = P[L.beta, L.beta]
-    np.testing.assert_allclose(dense.quadratic_diag(L.T_rows, P, 3 * L.n), np.sum((L.T @ Pb) * L.T, axis=1),
-                               rtol=1e-12, atol=0)
+    rng = np.random.default_rng(8)
+    X, P = rng.standard_normal(L.size), _spd(rng, L.size)
+    D = rng.standard_normal((L.size, L.G.shape[1])) * 0.1
+    balls = ball_blocks(L.body)
+
+    def run():
+        Q = len(L.kinematic_names()) + len(L.params.names)
+        mean, std = np.zeros((2, Q)), np.zeros((2, Q))
+        cov = {b: np.zeros((2, 3, 3)) for b in balls}
+        report(L, X, P, D, mean[1], std[1], balls, cov, 1)
+        return mean, std, cov
+
+    (ma, sa, ca), (mb, sb, cb) = _both(monkeypatch, run)
+    assert np.all(sa[1] > 0) and not ma[0].any()
+    np.testing.assert_allclose(ma, mb, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(sa, sb, rtol=1e-12, atol=0)
+    for b in balls:
+        np.testing.assert_array_equal(ca[b], cb[b])

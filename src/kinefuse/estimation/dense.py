@@ -1,15 +1,16 @@
 """Three of a filter frame's dense covariance operations in compiled loops (numba). Two with the same floats as
 their array forms: the prediction ``A P Aᵀ + Q`` (:func:`.process.predict`) and the symmetrised posterior
-``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B`` (:func:`.update.woodbury_posterior`); and the reported
-parameters' variances ``diag(T P_ββ Tᵀ)`` over the nonzeros of the block-sparse ``T``
-(:func:`quadratic_diag`).
+``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B`` (:func:`.update.woodbury_posterior`); and a frame's reported
+values and stds (:func:`report_rows`), whose parameters' ``p̄ + T β``, ``T D_β`` and ``diag(T P_ββ Tᵀ)`` it
+sums over the nonzeros of the block-sparse ``T`` (:func:`.observability.block_bases`).
 
 The first two are a few passes over an ``N x N`` matrix, which numpy makes as several whole-matrix temporaries,
 some of them over strided (transposed or column) views: at ``N = 247`` (the built-in ``fullbody``) they were 0.2
 and 0.15 ms of a 2.9 ms frame (``bench/profile_frame.py``), against about 0.03 ms each here. Every entry is
 computed by the same floating-point operations, in the same order, as the array form (numba does not contract
 ``a b + c`` into a fused multiply-add unless asked), so the results are identical, bit for bit
-(``tests/test_dense.py``). The third takes about 35 000 of the dense product's 2.8 million multiply-adds there.
+(``tests/test_dense.py``). The third takes about 80 000 of the dense products' 3.4 million multiply-adds there
+(and is the same to rounding).
 
 The array forms stay the reference and the fallback: without numba, where numba cannot cache machine code, and
 with ``compiled.ENABLED`` false (``KINEFUSE_COMPILED=0``).
@@ -17,11 +18,13 @@ with ``compiled.ENABLED`` false (``KINEFUSE_COMPILED=0``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from . import compiled
 
-#: (predict, symmetrised difference, quadratic diagonal) once built; False without numba or a cache locator
+#: (predict, symmetrised difference, report) once built; False without numba or a cache locator
 _kernels = None
 
 
@@ -34,7 +37,8 @@ def _get():
             _kernels = False
             return _kernels
         try:
-            _kernels = tuple(numba.njit(cache=True, nogil=True)(f) for f in (_predict_cov, _sym_sub, _quad_diag))
+            _kernels = tuple(numba.njit(cache=True, nogil=True)(f)
+                             for f in (_predict_cov, _sym_sub, _report))
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernels = False
     return _kernels
@@ -64,14 +68,14 @@ def symmetrised_difference(A: np.ndarray, G: np.ndarray) -> np.ndarray:
     return out
 
 
-def quadratic_diag(rows: tuple[np.ndarray, np.ndarray, np.ndarray], P: np.ndarray, b0: int) -> np.ndarray:
-    """``diag(T P_ββ Tᵀ)`` (the reported parameters' variances less the held combinations'), ``T`` given by its
-    nonzeros ``rows`` (:attr:`.layout.StateLayout.T_rows`) and ``P_ββ`` the block of ``P`` from state ``b0``
-    on: ``Σ_a Σ_b T_ia P_ab T_ib`` over row ``i``'s nonzeros only (rounding apart from the dense product's)."""
+def report_rows(rows: tuple[np.ndarray, np.ndarray, np.ndarray], T_alpha: np.ndarray, p_mean: np.ndarray,
+                X: np.ndarray, P: np.ndarray, D: np.ndarray, n3: int, mean: np.ndarray, std: np.ndarray) -> None:
+    """One frame's reported values and stds into ``mean`` and ``std`` (as :func:`.filter.report` has them on the
+    array path): the ``n3`` kinematic states' ``X`` and ``√(P_ii + |D_i|²)``, then the parameters'
+    ``p̄ + T β`` and ``√(diag(T P_ββ Tᵀ) + |T D_β + T_α|²)``, over ``T``'s nonzeros ``rows``."""
     indptr, indices, data = rows
-    out = np.empty(len(indptr) - 1)
-    _get()[2](indptr, indices, data, np.ascontiguousarray(P), b0, out)
-    return out
+    _get()[2](indptr, indices, data, np.ascontiguousarray(T_alpha, dtype=np.float64), p_mean, X,
+              np.ascontiguousarray(P), np.ascontiguousarray(D), n3, mean, std)
 
 
 def _predict_cov(M, n, dt, Qj, b0, Qb):
@@ -110,13 +114,31 @@ def _sym_sub(A, G, out):
             out[j, i] = v
 
 
-def _quad_diag(indptr, indices, data, P, b0, out):
+def _report(indptr, indices, data, Ta, pm, X, P, D, n3, mean, std):
+    g = D.shape[1]
+    for i in range(n3):
+        mean[i] = X[i]
+        v = P[i, i]
+        for a in range(g):
+            v += D[i, a] * D[i, a]
+        std[i] = math.sqrt(v)
+    e = np.empty(g)
     for i in range(len(indptr) - 1):
-        s = 0.0
-        for a in range(indptr[i], indptr[i + 1]):
-            ja = b0 + indices[a]
-            t = 0.0
+        v = pm[i]
+        for a in range(g):
+            e[a] = Ta[i, a]
+        quad = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            j = n3 + indices[k]
+            t = data[k]
+            v += t * X[j]
+            for a in range(g):
+                e[a] += t * D[j, a]
+            u = 0.0
             for b in range(indptr[i], indptr[i + 1]):
-                t += P[ja, b0 + indices[b]] * data[b]
-            s += data[a] * t
-        out[i] = s
+                u += P[j, n3 + indices[b]] * data[b]
+            quad += t * u
+        mean[n3 + i] = v
+        for a in range(g):
+            quad += e[a] * e[a]
+        std[n3 + i] = math.sqrt(quad)

@@ -557,19 +557,18 @@ def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mea
     """Fill one frame's reported values and stds (and ball-joint covariances): the kinematic states, then the
     parameters ``p = p̄ + diag(σ) (N β + G·0)``; every variance includes ``D Dᵀ`` (the held combinations)."""
     n3 = 3 * layout.n
-    mean[:n3] = X[:n3]
-    std[:n3] = np.sqrt(np.diag(P)[:n3] + np.sum(D[:n3] ** 2, 1))
-    if len(layout.params.names):
-        Tm = layout.T
-        beta = X[layout.beta]
-        mean[n3:] = layout.parameters(beta)
-        E = Tm @ D[layout.beta] + layout.T_alpha
-        if dense.available():  # diag(T P_ββ Tᵀ) over T's nonzeros (block-sparse: observability.block_bases)
-            var = dense.quadratic_diag(layout.T_rows, P, n3)
-        else:
+    if dense.available():  # (the same, over T's nonzeros: it is block-sparse, observability.block_bases)
+        dense.report_rows(layout.T_rows, layout.T_alpha, layout.params.mean, X, P, D, n3, mean, std)
+    else:
+        mean[:n3] = X[:n3]
+        std[:n3] = np.sqrt(np.diag(P)[:n3] + np.sum(D[:n3] ** 2, 1))
+        if len(layout.params.names):
+            Tm = layout.T
+            beta = X[layout.beta]
+            mean[n3:] = layout.parameters(beta)
+            E = Tm @ D[layout.beta] + layout.T_alpha
             Pb = P[layout.beta, layout.beta]
-            var = np.sum((Tm @ Pb) * Tm, axis=1)
-        std[n3:] = np.sqrt(var + np.sum(E**2, 1))
+            std[n3:] = np.sqrt(np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1))
     if balls:  # every ball's 3 x 3 block in one gather
         idx = np.array(list(balls.values()))  # (B, 3)
         Di = D[idx]  # (B, 3, g)

@@ -93,7 +93,7 @@ def block_bases(N: np.ndarray, G: np.ndarray, tol: float = 1e-9) -> tuple[np.nda
     :func:`unobservable_basis` mix every parameter; these leave the filter's estimate the same (``β`` turns by
     an orthogonal matrix, under which the update, the prior ``N(0, I)`` and the drift ``Nᵀ Q N`` are
     equivariant) and make ``∂p/∂β`` about 8 % nonzero there, which the reported stds use
-    (:func:`.dense.quadratic_diag`). Returns ``(N, G)`` unchanged where the projector's groups do not split
+    (:func:`.dense.report_rows`). Returns ``(N, G)`` unchanged where the projector's groups do not split
     cleanly (a group's eigenvalues not within ``1e-6`` of 0 or 1)."""
     from scipy.sparse.csgraph import connected_components
 
