@@ -116,3 +116,23 @@ def test_report_rows_is_the_array_form(monkeypatch, name):
     np.testing.assert_allclose(sa, sb, rtol=1e-12, atol=0)
     for b in balls:
         np.testing.assert_array_equal(ca[b], cb[b])
+
+
+@pytest.mark.parametrize("d, g", [(3, 26), (6, 0), (1, 4)])
+def test_block_nis_is_the_array_forms(d, g):
+    """The gate's normalised innovations, each reading's ``r_kᵀ (M_kk + A_k A_kᵀ + I)⁻¹ r_k``, compiled and by
+    numpy's batched solve, on readings whose rows are interleaved with another dimension's."""
+    rng = np.random.default_rng(d + g)
+    K = 9
+    m = K * d + 5
+    H = rng.standard_normal((m, 40))
+    M = H @ H.T
+    A = rng.standard_normal((m, g)) if g else None
+    r = rng.standard_normal(m) * 3
+    starts = np.sort(rng.choice(np.arange(0, m - d + 1, d), K, replace=False))
+    idx = starts[:, None] + np.arange(d)
+    S = M[idx[:, :, None], idx[:, None, :]] + np.eye(d)
+    if A is not None:
+        S += np.einsum("kia,kja->kij", A[idx], A[idx])
+    ref = np.sum(r[idx] * np.linalg.solve(S, r[idx][..., None])[..., 0], axis=1)
+    np.testing.assert_allclose(dense.block_nis(M, A, r, idx), ref, rtol=1e-10, atol=0)

@@ -24,7 +24,7 @@ import numpy as np
 
 from . import compiled
 
-#: (predict, symmetrised difference, report) once built; False without numba or a cache locator
+#: (predict, symmetrised difference, report, blocks' NIS) once built; False without numba or a cache locator
 _kernels = None
 
 
@@ -38,7 +38,7 @@ def _get():
             return _kernels
         try:
             _kernels = tuple(numba.njit(cache=True, nogil=True)(f)
-                             for f in (_predict_cov, _sym_sub, _report))
+                             for f in (_predict_cov, _sym_sub, _report, _block_nis))
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernels = False
     return _kernels
@@ -76,6 +76,16 @@ def report_rows(rows: tuple[np.ndarray, np.ndarray, np.ndarray], T_alpha: np.nda
     indptr, indices, data = rows
     _get()[2](indptr, indices, data, np.ascontiguousarray(T_alpha, dtype=np.float64), p_mean, X,
               np.ascontiguousarray(P), np.ascontiguousarray(D), n3, mean, std)
+
+
+def block_nis(M: np.ndarray, A: np.ndarray | None, r: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Each reading's normalised innovation ``r_kᵀ S_k⁻¹ r_k`` (the filter's gate), ``S_k = M_kk + A_k A_kᵀ + I``
+    its block of ``M = H P̃ Hᵀ`` and of the held combinations' ``A`` (or None), ``idx`` ``(K, d)`` the readings'
+    rows; by a ``d x d`` Cholesky factor each."""
+    out = np.empty(idx.shape[0])
+    _get()[3](np.ascontiguousarray(M), np.zeros((len(r), 0)) if A is None else np.ascontiguousarray(A),
+              np.ascontiguousarray(r, dtype=np.float64), np.ascontiguousarray(idx, dtype=np.int64), out)
+    return out
 
 
 def _predict_cov(M, n, dt, Qj, b0, Qb):
@@ -142,3 +152,33 @@ def _report(indptr, indices, data, Ta, pm, X, P, D, n3, mean, std):
         for a in range(g):
             quad += e[a] * e[a]
         std[n3 + i] = math.sqrt(quad)
+
+
+def _block_nis(M, A, r, idx, out):
+    K, d = idx.shape
+    g = A.shape[1]
+    L = np.empty((d, d))
+    y = np.empty(d)
+    for k in range(K):
+        for a in range(d):
+            ia = idx[k, a]
+            for b in range(a + 1):
+                ib = idx[k, b]
+                v = M[ia, ib]
+                for c in range(g):
+                    v += A[ia, c] * A[ib, c]
+                L[a, b] = v + (1.0 if a == b else 0.0)
+        # L L^T = S in place (lower), then L y = r_k: the NIS is |y|^2
+        nis = 0.0
+        for a in range(d):
+            for b in range(a + 1):
+                v = L[a, b]
+                for c in range(b):
+                    v -= L[a, c] * L[b, c]
+                L[a, b] = math.sqrt(v) if a == b else v / L[b, b]
+            v = r[idx[k, a]]
+            for c in range(a):
+                v -= L[a, c] * y[c]
+            y[a] = v / L[a, a]
+            nis += y[a] * y[a]
+        out[k] = nis

@@ -613,6 +613,10 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
         A = full.alpha_jacobian(X) + (times_P(Hg, D, full.columns) if D is not None and D.shape[1] else 0.0)
     dropped: list[int] = []
     for d, (sensors, idx) in gated.items():  # every sensor of one dimension in one batch; idx: (k, d) rows
+        if M is not None and dense.available():  # (the same, by a d x d Cholesky factor each, compiled)
+            nis = dense.block_nis(M, A, r, idx)
+            dropped += [sensors[j] for j in np.flatnonzero(nis > gates[d])]
+            continue
         if M is not None:
             S = M[idx[:, :, None], idx[:, None, :]] + np.eye(d)
         else:
