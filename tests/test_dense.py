@@ -12,7 +12,7 @@ from kinefuse.api import estimate
 from kinefuse.estimation import compiled, dense
 from kinefuse.estimation.filter import build_layout
 from kinefuse.estimation.options import EstimationOptions
-from kinefuse.estimation.process import beta_drift_rate, jerk_variances, predict
+from kinefuse.estimation.process import beta_drift_rate, jerk_variances, predict, predict_rows
 from kinefuse.estimation.update import woodbury_posterior
 from kinefuse.sensors import load_model
 from kinefuse.sim.simulate import SimOptions, simulate
@@ -49,6 +49,9 @@ def test_predict_is_the_array_forms_floats(monkeypatch, name, drift):
     (Xa, Pa), (Xb, Pb) = _both(monkeypatch, lambda: predict(L, X, P, 0.013, jv, rate))
     assert np.array_equal(Xa, Xb) and np.array_equal(Pa, Pb)
     assert not np.array_equal(Pa, P)  # (it did something)
+    M = rng.standard_normal((L.size, 5))  # (the held combinations' sensitivity: a matrix with the state on axis 0)
+    Ma, Mb = _both(monkeypatch, lambda: predict_rows(L, M, 0.013))
+    assert np.array_equal(Ma, Mb) and not np.array_equal(Ma, M)
 
 
 def test_predict_with_a_full_drift_matrix(monkeypatch):

@@ -24,12 +24,13 @@ import numpy as np
 
 from . import compiled
 
-#: (predict, symmetrised difference, report, blocks' NIS) once built; False without numba or a cache locator
+#: (predict, symmetrised difference, report, blocks' NIS, predicted rows) once built; False without numba or a
+#: cache locator
 _kernels = None
 
 
 def _get():
-    global _kernels
+    global _kernels, _predict_rows
     if _kernels is None:
         try:
             import numba
@@ -37,8 +38,10 @@ def _get():
             _kernels = False
             return _kernels
         try:
+            # (_predict_rows compiled first: _predict_cov calls it, and numba resolves the call when compiling)
+            _predict_rows = numba.njit(cache=True, nogil=True)(_predict_rows)
             _kernels = tuple(numba.njit(cache=True, nogil=True)(f)
-                             for f in (_predict_cov, _sym_sub, _report, _block_nis))
+                             for f in (_predict_cov, _sym_sub, _report, _block_nis)) + (_predict_rows,)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernels = False
     return _kernels
@@ -55,9 +58,18 @@ def predict_covariance(P: np.ndarray, n: int, dt: float, Qj: np.ndarray, b0: int
     θ'']`` first, blocks of ``n``), ``Qj`` their ``(3, 3, n)`` noise blocks, and ``Qb`` (or None) the
     parameters' drift ``Q_β / dt``, added times ``dt`` to the block from state ``b0`` on."""
     Qb = np.zeros((0, 0)) if Qb is None else np.ascontiguousarray(Qb, dtype=np.float64)
-    Qj = np.broadcast_to(Qj if np.ndim(Qj) == 3 else np.asarray(Qj)[..., None], (3, 3, n))
+    if np.ndim(Qj) != 3:
+        Qj = np.broadcast_to(np.asarray(Qj)[..., None], (3, 3, n))
     out = np.array(P, dtype=np.float64, order="C")
     _get()[0](out, n, float(dt), np.ascontiguousarray(Qj, dtype=np.float64), b0, Qb)
+    return out
+
+
+def predict_rows(M: np.ndarray, n: int, dt: float) -> np.ndarray:
+    """``A M`` in a new array, for a state vector or a matrix with the state on axis 0 (as
+    :func:`.process.predict_rows`)."""
+    out = np.array(M, dtype=np.float64, order="C")
+    _get()[4](out.reshape(out.shape[0], -1), n, float(dt))
     return out
 
 
@@ -93,12 +105,7 @@ def _predict_cov(M, n, dt, Qj, b0, Qb):
     values), then on the columns, then ``Q`` (as :func:`.process.predict` does it with slices)."""
     N = M.shape[0]
     c = dt * dt / 2
-    for i in range(n):  # rows: θ += dt θ' + dt²/2 θ''
-        for j in range(N):
-            M[i, j] += dt * M[n + i, j] + c * M[2 * n + i, j]
-    for i in range(n, 2 * n):  # θ' += dt θ''
-        for j in range(N):
-            M[i, j] += dt * M[n + i, j]
+    _predict_rows(M, n, dt)  # rows: θ += dt θ' + dt²/2 θ'', then θ' += dt θ''
     for i in range(N):  # columns, the same two steps
         for j in range(n):
             M[i, j] += dt * M[i, n + j] + c * M[i, 2 * n + j]
@@ -182,3 +189,14 @@ def _block_nis(M, A, r, idx, out):
             y[a] = v / L[a, a]
             nis += y[a] * y[a]
         out[k] = nis
+
+
+def _predict_rows(M, n, dt):
+    """In place: ``A`` on the rows of ``M`` (the first block first: it reads the others' old values)."""
+    c = dt * dt / 2
+    for i in range(n):
+        for j in range(M.shape[1]):
+            M[i, j] += dt * M[n + i, j] + c * M[2 * n + i, j]
+    for i in range(n, 2 * n):
+        for j in range(M.shape[1]):
+            M[i, j] += dt * M[n + i, j]

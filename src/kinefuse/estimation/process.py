@@ -59,6 +59,8 @@ def beta_drift_rate(layout: StateLayout) -> np.ndarray:
 def predict_rows(layout: StateLayout, M: np.ndarray, dt: float) -> np.ndarray:
     """``A M`` for a state vector or a matrix with the state on axis 0, using A's block structure."""
     n = layout.n
+    if dense.available() and M.dtype == np.float64:  # (the same floats, compiled)
+        return dense.predict_rows(M, n, dt)
     out = M.copy()
     out[:n] += dt * M[n : 2 * n] + (dt * dt / 2) * M[2 * n : 3 * n]
     out[n : 2 * n] += dt * M[2 * n : 3 * n]
@@ -76,6 +78,22 @@ def _jerk_entries(n: int) -> tuple[np.ndarray, np.ndarray]:
     return rows, cols
 
 
+_last_noise: tuple | None = None  # (dt, jerk_var, Q_j) of the last prediction: a trial's dt is mostly the same
+
+
+def _jerk_noise(dt: float, jerk_var: np.ndarray) -> np.ndarray:
+    """:func:`jerk_blocks`'s ``Q_j`` (read-only), kept from the last call with the same ``dt`` and the same
+    ``jerk_var`` array (the filter's, which nothing modifies)."""
+    global _last_noise
+    last = _last_noise
+    if last is not None and last[0] == dt and last[1] is jerk_var:
+        return last[2]
+    _, Qj = jerk_blocks(dt, jerk_var)
+    Qj.setflags(write=False)
+    _last_noise = (dt, jerk_var, Qj)
+    return Qj
+
+
 def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_var: np.ndarray,
             beta_rate: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """``X̃ = A X``, ``P̃ = A P Aᵀ + Q`` (eqs. 6-7), using A's block structure (O(N²), not O(N³)).
@@ -85,7 +103,7 @@ def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_v
     n = layout.n
     s0, s1, s2 = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
     Xp = predict_rows(layout, X, dt)
-    _, Qj = jerk_blocks(dt, jerk_var)
+    Qj = _jerk_noise(dt, jerk_var)
     drift = beta_rate if beta_rate is not None and beta_rate.size else None
     if dense.available():  # (the same floats, in compiled loops)
         return Xp, dense.predict_covariance(P, n, dt, Qj, 3 * n, drift)
