@@ -117,8 +117,10 @@ def test_report_rows_is_the_array_form(monkeypatch, name):
     assert np.all(sa[1] > 0) and not ma[0].any()
     np.testing.assert_allclose(ma, mb, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(sa, sb, rtol=1e-12, atol=0)
+    assert balls
     for b in balls:
-        np.testing.assert_array_equal(ca[b], cb[b])
+        np.testing.assert_allclose(ca[b], cb[b], rtol=1e-12, atol=1e-15)
+        assert ca[b][1].any() and not ca[b][0].any()
 
 
 @pytest.mark.parametrize("d, g", [(3, 26), (6, 0), (1, 4)])

@@ -81,13 +81,17 @@ def symmetrised_difference(A: np.ndarray, G: np.ndarray) -> np.ndarray:
 
 
 def report_rows(rows: tuple[np.ndarray, np.ndarray, np.ndarray], T_alpha: np.ndarray, p_mean: np.ndarray,
-                X: np.ndarray, P: np.ndarray, D: np.ndarray, n3: int, mean: np.ndarray, std: np.ndarray) -> None:
+                X: np.ndarray, P: np.ndarray, D: np.ndarray, n3: int, mean: np.ndarray, std: np.ndarray,
+                balls: np.ndarray) -> np.ndarray:
     """One frame's reported values and stds into ``mean`` and ``std`` (as :func:`.filter.report` has them on the
     array path): the ``n3`` kinematic states' ``X`` and ``√(P_ii + |D_i|²)``, then the parameters'
-    ``p̄ + T β`` and ``√(diag(T P_ββ Tᵀ) + |T D_β + T_α|²)``, over ``T``'s nonzeros ``rows``."""
+    ``p̄ + T β`` and ``√(diag(T P_ββ Tᵀ) + |T D_β + T_α|²)``, over ``T``'s nonzeros ``rows``. Returns the
+    ``3 x 3`` blocks of ``P + D Dᵀ`` at the state indices ``balls`` ``(B, 3)`` (the ball joints')."""
     indptr, indices, data = rows
+    out = np.empty((len(balls), 3, 3))
     _get()[2](indptr, indices, data, np.ascontiguousarray(T_alpha, dtype=np.float64), p_mean, X,
-              np.ascontiguousarray(P), np.ascontiguousarray(D), n3, mean, std)
+              np.ascontiguousarray(P), np.ascontiguousarray(D), n3, mean, std, balls, out)
+    return out
 
 
 def block_nis(M: np.ndarray, A: np.ndarray | None, r: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -131,8 +135,17 @@ def _sym_sub(A, G, out):
             out[j, i] = v
 
 
-def _report(indptr, indices, data, Ta, pm, X, P, D, n3, mean, std):
+def _report(indptr, indices, data, Ta, pm, X, P, D, n3, mean, std, balls, out):
     g = D.shape[1]
+    for b in range(balls.shape[0]):
+        for u in range(3):
+            iu = balls[b, u]
+            for v in range(3):
+                iv = balls[b, v]
+                w = 0.0
+                for a in range(g):
+                    w += D[iu, a] * D[iv, a]
+                out[b, u, v] = P[iu, iv] + w
     for i in range(n3):
         mean[i] = X[i]
         v = P[i, i]

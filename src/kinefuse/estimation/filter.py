@@ -369,6 +369,7 @@ def run_filter(
         acc_n = np.zeros(len(keys), dtype=np.int64)
         balls = ball_blocks(body)
         ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
+        ball_idx = np.array(list(balls.values()), dtype=np.int64).reshape(-1, 3)
         rblocks = rotation_blocks(layout)
         jerk_var = jerk_variances(layout, options.jerk_std)
         beta_rate = beta_drift_rate(layout)
@@ -524,7 +525,7 @@ def run_filter(
                 acc_res += np.bincount(ids, (r_w * frame.noise) ** 2, len(keys))
                 acc_n += np.bincount(ids, minlength=len(keys))
                 acc_inn += np.bincount(ids, inn ** 2 / S_diag, len(keys))
-            report(layout, X, P, D, mean[k], std[k], balls, ball_cov, k)
+            report(layout, X, P, D, mean[k], std[k], balls, ball_cov, k, ball_idx)
             if progress is not None:
                 progress(k + 1, T)
         seconds = _time.perf_counter() - t_start
@@ -553,12 +554,15 @@ def ball_blocks(body: Body) -> dict[str, np.ndarray]:
 
 
 def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mean: np.ndarray, std: np.ndarray,
-           balls: dict[str, np.ndarray], ball_cov: dict[str, np.ndarray], k: int) -> None:
+           balls: dict[str, np.ndarray], ball_cov: dict[str, np.ndarray], k: int,
+           ball_idx: np.ndarray | None = None) -> None:
     """Fill one frame's reported values and stds (and ball-joint covariances): the kinematic states, then the
-    parameters ``p = p̄ + diag(σ) (N β + G·0)``; every variance includes ``D Dᵀ`` (the held combinations)."""
+    parameters ``p = p̄ + diag(σ) (N β + G·0)``; every variance includes ``D Dᵀ`` (the held combinations).
+    ``ball_idx``: ``balls``' indices as one ``(B, 3)`` array, if the caller keeps it (made here otherwise)."""
     n3 = 3 * layout.n
+    idx = np.array(list(balls.values()), dtype=np.int64).reshape(-1, 3) if ball_idx is None else ball_idx  # (B, 3)
     if dense.available():  # (the same, over T's nonzeros: it is block-sparse, observability.block_bases)
-        dense.report_rows(layout.T_rows, layout.T_alpha, layout.params.mean, X, P, D, n3, mean, std)
+        blocks = dense.report_rows(layout.T_rows, layout.T_alpha, layout.params.mean, X, P, D, n3, mean, std, idx)
     else:
         mean[:n3] = X[:n3]
         std[:n3] = np.sqrt(np.diag(P)[:n3] + np.sum(D[:n3] ** 2, 1))
@@ -569,12 +573,10 @@ def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mea
             E = Tm @ D[layout.beta] + layout.T_alpha
             Pb = P[layout.beta, layout.beta]
             std[n3:] = np.sqrt(np.sum((Tm @ Pb) * Tm, axis=1) + np.sum(E**2, 1))
-    if balls:  # every ball's 3 x 3 block in one gather
-        idx = np.array(list(balls.values()))  # (B, 3)
-        Di = D[idx]  # (B, 3, g)
+        Di = D[idx]  # (B, 3, g): every ball's 3 x 3 block in one gather
         blocks = P[idx[:, :, None], idx[:, None, :]] + Di @ np.swapaxes(Di, 1, 2)
-        for name, block in zip(balls, blocks):
-            ball_cov[name][k] = block
+    for name, block in zip(balls, blocks):
+        ball_cov[name][k] = block
 
 
 def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], D: np.ndarray | None = None
