@@ -9,8 +9,9 @@ built-in types (markers, pose sensors, fused IMU orientations, gyroscopes, accel
 goniometers; an IK setup's coordinate tasks are goniometers): the same formulas, one segment, coordinate and
 reading at a time, instead of a few hundred small array operations, which were most of a frame's time
 (``bench/profile_frame.py``). ``∂x/∂p`` has a few nonzero columns per reading (the offsets of its chain, its own
-parameters), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T`` only, not formed as a dense product. The
-results agree with the array path to rounding (the order of the floating-point operations differs):
+parameters), so ``∂x/∂β = ∂x/∂p T`` is summed over those rows of ``T`` only, and over their nonzeros (``T`` is
+block-sparse: :func:`.observability.block_bases`), not formed as a dense product. The results agree with the
+array path to rounding (the order of the floating-point operations differs):
 ``tests/test_compiled.py`` compares the two on OpenSim's and the built-in bodies.
 
 Three functions, compiled apart so that a frame compiles only what it needs: :func:`_evaluate` (the kinematics
