@@ -1,16 +1,18 @@
-"""Three of a filter frame's dense covariance operations in compiled loops (numba). Two with the same floats as
-their array forms: the prediction ``A P Aᵀ + Q`` (:func:`.process.predict`) and the symmetrised posterior
-``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B`` (:func:`.update.woodbury_posterior`); and a frame's reported
-values and stds (:func:`report_rows`), whose parameters' ``p̄ + T β``, ``T D_β`` and ``diag(T P_ββ Tᵀ)`` it
-sums over the nonzeros of the block-sparse ``T`` (:func:`.observability.block_bases`).
+"""A filter frame's dense covariance operations in compiled loops (numba).
 
-The first two are a few passes over an ``N x N`` matrix, which numpy makes as several whole-matrix temporaries,
-some of them over strided (transposed or column) views: at ``N = 247`` (the built-in ``fullbody``) they were 0.2
-and 0.15 ms of a 2.9 ms frame (``bench/profile_frame.py``), against about 0.03 ms each here. Every entry is
-computed by the same floating-point operations, in the same order, as the array form (numba does not contract
-``a b + c`` into a fused multiply-add unless asked), so the results are identical, bit for bit
-(``tests/test_dense.py``). The third takes about 80 000 of the dense products' 3.4 million multiply-adds there
-(and is the same to rounding).
+- With the same floats as their array forms, bit for bit: the prediction ``A P Aᵀ + Q`` and ``A X``, ``A D``
+  (:func:`predict_covariance`, :func:`predict_rows`; :mod:`.process`) and the symmetrised posterior
+  ``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B`` (:func:`symmetrised_difference`;
+  :func:`.update.woodbury_posterior`). These are a few passes over an ``N x N`` matrix, which numpy makes as
+  several whole-matrix temporaries, some over strided (transposed or column) views: at ``N = 247`` (the built-in
+  ``fullbody``) they were 0.2 and 0.15 ms of a 2.9 ms frame (line-profiled), against 0.05 and 0.07 ms here
+  (timed alone). Every entry is computed by the same floating-point operations in the same order (numba does not
+  contract ``a b + c`` into a fused multiply-add unless asked; ``tests/test_dense.py``).
+- To rounding: a frame's reported values and stds and the ball joints' covariance blocks (:func:`report_rows`),
+  whose parameters' ``p̄ + T β``, ``T D_β`` and ``diag(T P_ββ Tᵀ)`` it sums over the nonzeros of the
+  block-sparse ``T`` (:func:`.observability.block_bases`: about 80 000 of the dense products' 3.4 million
+  multiply-adds on fullbody), and the gate's normalised innovations by a ``d x d`` Cholesky factor per reading
+  (:func:`block_nis`).
 
 The array forms stay the reference and the fallback: without numba, where numba cannot cache machine code, and
 with ``compiled.ENABLED`` false (``KINEFUSE_COMPILED=0``).
