@@ -9,9 +9,10 @@ best of three runs, one BLAS thread), then, under the profiler, per frame:
 
 - the parts of the filter's frame: ``measure`` (every evaluation of the readings and their Jacobian), within it
   the compiled evaluation (estimation/compiled.py: frames of the built-in sensor types) and, for other frames,
-  the forward kinematics and the stacking, the gate (one
-  ``measure`` at the prediction, ``H P̃``, each reading's test), the update (``map_update``: its evaluations and its
-  algebra), the prediction and the reported stds: calls per frame, inclusive ms per frame;
+  the forward kinematics and the stacking, the gate (one ``measure`` at the prediction, ``H P̃``, each reading's
+  test, compiled), the update (``map_update``: its evaluations and its algebra, within it the Woodbury
+  posterior), the blockwise products ``H P̃`` and ``H D`` wherever they are made (``update.times_P``), the
+  prediction and the reported stds: calls per frame, inclusive ms per frame;
 - the functions with the most time of their own (ms per frame; a function's own time includes the array
   operators it applies, which the profiler does not see as calls: ``map_update``'s own time is mostly its
   matrix products).
@@ -40,7 +41,10 @@ PARTS = (
     ("  forward kinematics (other frames)", "model/kinematics.py", "forward"),
     ("  sensors and stacking (other frames)", "estimation/assemble.py", "stack"),
     ("gate (incl. one measure)", "estimation/filter.py", "_gate"),
+    ("  each reading's NIS, compiled", "estimation/dense.py", "block_nis"),
     ("update (incl. its measures)", "estimation/update.py", "map_update"),
+    ("  posterior P̃ − BᵀB (Woodbury)", "estimation/update.py", "woodbury_posterior"),
+    ("H P̃ and H D, blockwise (every call: gate, update, D)", "estimation/update.py", "times_P"),
     ("prediction", "estimation/process.py", "predict"),
     ("reported stds", "estimation/filter.py", "report"),
     ("the whole loop", "estimation/filter.py", "run_filter"),
