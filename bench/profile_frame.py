@@ -44,7 +44,7 @@ PARTS = (
     ("  each reading's NIS, compiled", "estimation/dense.py", "block_nis"),
     ("update (incl. its measures)", "estimation/update.py", "map_update"),
     ("  posterior P̃ − BᵀB (Woodbury)", "estimation/update.py", "woodbury_posterior"),
-    ("H P̃ and H D, blockwise (every call: gate, update, D)", "estimation/update.py", "times_P"),
+    ("H P̃, H D blockwise (all calls)", "estimation/update.py", "times_P"),
     ("prediction", "estimation/process.py", "predict"),
     ("reported stds", "estimation/filter.py", "report"),
     ("the whole loop", "estimation/filter.py", "run_filter"),
