@@ -44,6 +44,7 @@ from ..sensors.magnetometer import Magnetometer
 from ..sensors.marker import Marker
 from ..sensors.orientation import Orientation
 from ..sensors.pose import Pose
+from .layout import nonzero_rows
 
 #: False: every frame takes the array path (the reference the tests compare with); the environment variable
 #: ``KINEFUSE_COMPILED=0`` sets it at import
@@ -68,19 +69,22 @@ def _get_kernel():
             return _kernel
         # (the helpers compiled first: numba resolves the kernel's calls to them when compiling it)
         global _rodrigues, _three_rows, _cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame
+        global _rotation_bias_columns
         try:
             # (_three_rows inlined: vectorised so; _rodrigues inlined: a marker frame's first call then loads one
             # compiled library from the cache, not two, 0.05-0.1 s of the start-up)
             inline = [numba.njit(cache=True, nogil=True, inline="always")(f) for f in (_three_rows, _rodrigues)]
             helpers = inline + [numba.njit(cache=True, nogil=True)(f)
-                                for f in (_cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame)]
+                                for f in (_cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame,
+                                          _rotation_bias_columns)]
             kernel = numba.njit(cache=True, nogil=True)(_evaluate)
             inertial = numba.njit(cache=True, nogil=True)(_inertial)
             rates = numba.njit(cache=True, nogil=True)(_kin_rates)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernel = False
             return _kernel
-        _three_rows, _rodrigues, _cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame = helpers
+        (_three_rows, _rodrigues, _cross_into, _accel_rotation, _jet, _hat_into, _sensor_frame,
+         _rotation_bias_columns) = helpers
         _kernel, _inertial_kernel, _rates_kernel = kernel, inertial, rates
     return _kernel
 
@@ -333,10 +337,7 @@ def _param_map(layout) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.nda
     out = layout.__dict__.get("_compiled_param_map")
     if out is None:
         TT = np.ascontiguousarray(np.hstack([layout.T, layout.T_alpha]), dtype=np.float64)
-        nz = TT != 0
-        rows, cols = np.nonzero(nz)
-        out = (TT, (np.r_[0, np.cumsum(nz.sum(1))].astype(np.int64), cols.astype(np.int64),
-                    np.ascontiguousarray(TT[rows, cols])))
+        out = (TT, nonzero_rows(TT))
         layout.__dict__["_compiled_param_map"] = out
     return out
 
@@ -878,19 +879,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
         if not with_params:
             continue
         _hat_into(yv, Kr)  # [y]x
-        ne = 0
-        for o in range(6):
-            col = yown[i, o]
-            if col < 0:
-                continue
-            ecol[ne] = col
-            for a in range(3):
-                if o < 3:
-                    val = Kr[a, 0] * Jr[0, o] + Kr[a, 1] * Jr[1, o] + Kr[a, 2] * Jr[2, o]
-                else:
-                    val = 1.0 if a == o - 3 else 0.0
-                evals[a, ne] = val * (1.0 / noise[i0 + a])
-            ne += 1
+        ne = _rotation_bias_columns(yown[i], 6, 1.0, Kr, Jr, yv, noise, i0, ecol, evals)
         if ne:
             _three_rows(H, Ha, i0, ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2)
     # the accelerometers: reading M (ẍ − g) + bias, x = p_k + R_k s (kinematics.point and point_jacobian,
@@ -1027,21 +1016,7 @@ def _inertial(res, H, Ha, R, p, h, hd, hdd, u, ud, udd, w, vel, dw, acc, chain_c
         if not with_params:
             continue
         _hat_into(yv, Kr)  # [y]x
-        ne = 0
-        for o in range(7):
-            col = bown[i, o]
-            if col < 0:
-                continue
-            ecol[ne] = col
-            for a in range(3):
-                if o < 3:
-                    val = gain * (Kr[a, 0] * Jr[0, o] + Kr[a, 1] * Jr[1, o] + Kr[a, 2] * Jr[2, o])
-                elif o < 6:
-                    val = 1.0 if a == o - 3 else 0.0
-                else:
-                    val = yv[a]
-                evals[a, ne] = val * (1.0 / noise[i0 + a])
-            ne += 1
+        ne = _rotation_bias_columns(bown[i], 7, gain, Kr, Jr, yv, noise, i0, ecol, evals)
         if ne:
             _three_rows(H, Ha, i0, ecol, evals, ne, TT, tptr, tidx, tval, nbeta, c0, acc0, acc1, acc2)
 
@@ -1234,6 +1209,29 @@ def _hat_into(v, K):
     K[0, 0], K[0, 1], K[0, 2] = 0.0, -v[2], v[1]
     K[1, 0], K[1, 1], K[1, 2] = v[2], 0.0, -v[0]
     K[2, 0], K[2, 1], K[2, 2] = -v[1], v[0], 0.0
+
+
+def _rotation_bias_columns(own, width, gain, Kr, Jr, yv, noise, i0, ecol, evals):
+    """A gyroscope's or magnetometer's ``∂r/∂p`` columns (whitened) into ``ecol``/``evals``; returns how many:
+    ``gain [y]x Jr(ρ)`` for its rotation ``ρ`` (own parameters 0-2), ``I`` for its bias (3-5) and, with ``width``
+    7 (a magnetometer), ``y`` for its gain (6). ``own``: the parameters' columns in ``p``, -1 where not
+    estimated. (A gyroscope's ``gain`` is 1.0: the same floats.)"""
+    ne = 0
+    for o in range(width):
+        col = own[o]
+        if col < 0:
+            continue
+        ecol[ne] = col
+        for a in range(3):
+            if o < 3:
+                val = gain * (Kr[a, 0] * Jr[0, o] + Kr[a, 1] * Jr[1, o] + Kr[a, 2] * Jr[2, o])
+            elif o < 6:
+                val = 1.0 if a == o - 3 else 0.0
+            else:
+                val = yv[a]
+            evals[a, ne] = val * (1.0 / noise[i0 + a])
+        ne += 1
+    return ne
 
 
 def _sensor_frame(rho, Rk, horner, series_s, Kr, Q, Rs, Jr, Mk):

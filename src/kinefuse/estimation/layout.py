@@ -92,12 +92,8 @@ class StateLayout:
 
     @cached_property
     def T_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:attr:`T`'s nonzeros by rows, ``(indptr, indices, data)`` as a CSR matrix has them."""
-        T = self.T
-        nz = T != 0
-        indptr = np.r_[0, np.cumsum(nz.sum(1))].astype(np.int64)
-        rows, cols = np.nonzero(nz)
-        return indptr, cols.astype(np.int64), np.ascontiguousarray(T[rows, cols], dtype=np.float64)
+        """:attr:`T`'s nonzeros by rows (:func:`nonzero_rows`)."""
+        return nonzero_rows(self.T)
 
     @cached_property
     def T_alpha(self) -> np.ndarray:
@@ -129,6 +125,15 @@ class StateLayout:
         for i, own, pidx in self.params.sensor_slices:
             out[i][own] = p[pidx]
         return out
+
+
+def nonzero_rows(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A matrix's nonzeros by rows, ``(indptr, indices, data)`` as a CSR matrix has them (int64 and float64, for
+    the compiled loops that sum over them)."""
+    nz = M != 0
+    rows, cols = np.nonzero(nz)
+    return (np.r_[0, np.cumsum(nz.sum(1))].astype(np.int64), cols.astype(np.int64),
+            np.ascontiguousarray(M[rows, cols], dtype=np.float64))
 
 
 def carry_parameters(src: StateLayout, beta: np.ndarray, P_bb: np.ndarray, dst: StateLayout
