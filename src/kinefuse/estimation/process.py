@@ -78,20 +78,19 @@ def _jerk_entries(n: int) -> tuple[np.ndarray, np.ndarray]:
     return rows, cols
 
 
-_last_noise: tuple | None = None  # (dt, jerk_var, Q_j) of the last prediction: a trial's dt is mostly the same
+@functools.lru_cache(maxsize=16)
+def _jerk_noise_of(dt: float, jerk_var: bytes) -> np.ndarray:
+    _, Qj = jerk_blocks(dt, np.frombuffer(jerk_var))
+    Qj.setflags(write=False)
+    return Qj
 
 
 def _jerk_noise(dt: float, jerk_var: np.ndarray) -> np.ndarray:
-    """:func:`jerk_blocks`'s ``Q_j`` (read-only), kept from the last call with the same ``dt`` and the same
-    ``jerk_var`` array (the filter's, which nothing modifies)."""
-    global _last_noise
-    last = _last_noise
-    if last is not None and last[0] == dt and last[1] is jerk_var:
-        return last[2]
-    _, Qj = jerk_blocks(dt, jerk_var)
-    Qj.setflags(write=False)
-    _last_noise = (dt, jerk_var, Qj)
-    return Qj
+    """:func:`jerk_blocks`'s ``Q_j`` (read-only), kept for the last few ``(dt, jerk_var)`` (a trial's ``dt`` is
+    mostly the same)."""
+    if np.ndim(jerk_var) == 0:
+        return jerk_blocks(dt, jerk_var)[1]
+    return _jerk_noise_of(float(dt), np.ascontiguousarray(jerk_var, dtype=np.float64).tobytes())
 
 
 def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_var: np.ndarray,

@@ -17,7 +17,18 @@ from .layout import StateLayout
 TWO_PI = 2 * np.pi
 
 
-def rotation_blocks(layout: StateLayout) -> list[tuple[str, np.ndarray, bool]]:
+class RotationBlocks(list):
+    """:func:`rotation_blocks`' list, with every block's indices concatenated (``index``) and each block's start
+    in them (``starts``), for :func:`reparameterise`'s check of them all in one gather."""
+
+    def __init__(self, blocks: list[tuple[str, np.ndarray, bool]]):
+        super().__init__(blocks)
+        sizes = [len(idx) for _, idx, _ in blocks]
+        self.index = np.concatenate([idx for _, idx, _ in blocks]) if blocks else np.zeros(0, np.intp)
+        self.starts = np.r_[0, np.cumsum(sizes)[:-1]].astype(np.intp) if blocks else np.zeros(0, np.intp)
+
+
+def rotation_blocks(layout: StateLayout) -> RotationBlocks:
     """``(segment, coordinate indices, is_axis2)`` of every exponential-map block of the body."""
     body = layout.body
     out = []
@@ -27,7 +38,7 @@ def rotation_blocks(layout: StateLayout) -> list[tuple[str, np.ndarray, bool]]:
             out.append((seg.name, np.arange(sl.stop - 3, sl.stop), False))
         elif seg.joint.type == "axis2":
             out.append((seg.name, np.arange(sl.start, sl.stop), True))
-    return out
+    return RotationBlocks(out)
 
 
 def flip(r: np.ndarray, rd: np.ndarray, rdd: np.ndarray) -> np.ndarray:
@@ -41,29 +52,14 @@ def flip(r: np.ndarray, rd: np.ndarray, rdd: np.ndarray) -> np.ndarray:
     return np.concatenate([r * (1 - TWO_PI / th), Dg @ rd, Dg @ rdd + d2])
 
 
-_BLOCK_INDEX: dict[int, tuple] = {}  # id(blocks) -> (blocks, their indices concatenated, each block's start)
-
-
-def _block_index(blocks: list[tuple[str, np.ndarray, bool]]) -> tuple[np.ndarray, np.ndarray]:
-    out = _BLOCK_INDEX.get(id(blocks))
-    if out is None or out[0] is not blocks:  # (the list is kept with its entry, so its id is not reused)
-        if len(_BLOCK_INDEX) >= 64:
-            _BLOCK_INDEX.pop(next(iter(_BLOCK_INDEX)))
-        sizes = [len(idx) for _, idx, _ in blocks]
-        out = (blocks, np.concatenate([idx for _, idx, _ in blocks]), np.r_[0, np.cumsum(sizes)[:-1]].astype(np.intp))
-        _BLOCK_INDEX[id(blocks)] = out
-    return out[1], out[2]
-
-
 def reparameterise(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray,
                    blocks: list[tuple[str, np.ndarray, bool]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """Flip every block with ``|r| > π``; returns the new state, covariance, sensitivity and the flipped names."""
     n = layout.n
     flipped = []
-    if blocks:  # (most frames: every block well inside |r| < π, seen in one gather)
-        allidx, starts = _block_index(blocks)
-        v = X[allidx]
-        if float(np.add.reduceat(v * v, starts).max()) < np.pi**2 * (1 - 1e-9):
+    if isinstance(blocks, RotationBlocks) and blocks:  # (most frames: every block well inside |r| < π, in one gather)
+        v = X[blocks.index]
+        if float(np.add.reduceat(v * v, blocks.starts).max()) < np.pi**2 * (1 - 1e-9):
             return X, P, D, flipped
     for name, idx, axis2 in blocks:
         r = X[idx]

@@ -80,13 +80,8 @@ def times_P(H: np.ndarray, P: np.ndarray, columns: tuple[slice, ...] | None = No
 
 
 def times_Ht(A: np.ndarray, H: np.ndarray, columns: tuple[slice, ...] | None = None) -> np.ndarray:
-    """``A Hᵀ`` with only the column blocks ``columns`` of ``H`` (as :func:`times_P`)."""
-    if columns is None:
-        return A @ H.T
-    out = A[:, columns[0]] @ H[:, columns[0]].T
-    for c in columns[1:]:
-        out += A[:, c] @ H[:, c].T
-    return out
+    """``A Hᵀ`` with only the column blocks ``columns`` of ``H`` (:func:`times_P` of ``A`` and ``Hᵀ``)."""
+    return times_P(A, H.T, columns)
 
 
 def _cho_solve(c: np.ndarray, b: np.ndarray) -> np.ndarray:
