@@ -54,6 +54,43 @@ def test_predict_is_the_array_forms_floats(monkeypatch, name, drift):
     assert np.array_equal(Ma, Mb) and not np.array_equal(Ma, M)
 
 
+def test_predict_in_place_is_the_copys_floats(monkeypatch):
+    """``overwrite``: the prediction made in ``P``'s own array (the filter's, to keep one ``N x N`` buffer fewer)
+    is the copy's, bit for bit, compiled and on the array path; a read-only ``P`` is copied, not written."""
+    model = load_model("fullbody")
+    L = build_layout(model.body, model.sensors, EstimationOptions())
+    rng = np.random.default_rng(5)
+    X, P = rng.standard_normal(L.size), _spd(rng, L.size)
+    jv, rate = jerk_variances(L, 30.0), beta_drift_rate(L)
+
+    def both_ways():
+        ref = predict(L, X, P, 0.01, jv, rate)[1]
+        work = P.copy()
+        out = predict(L, X, work, 0.01, jv, rate, overwrite=True)[1]
+        frozen = P.copy()
+        frozen.setflags(write=False)
+        kept = predict(L, X, frozen, 0.01, jv, rate, overwrite=True)[1]
+        return ref, out, work, kept, frozen
+
+    for ref, out, work, kept, frozen in _both(monkeypatch, both_ways):
+        assert out is work and np.array_equal(out, ref)
+        assert kept is not frozen and np.array_equal(kept, ref) and np.array_equal(frozen, P)
+        assert not np.array_equal(ref, P)
+
+
+def test_posterior_in_place_is_the_new_arrays_floats():
+    rng = np.random.default_rng(6)
+    A, B = _spd(rng, 40), rng.standard_normal((40, 9))
+    G = B @ B.T
+    ref = dense.symmetrised_difference(A, G)
+    work = G.copy()
+    out = dense.symmetrised_difference(A, work, overwrite_g=True)
+    assert out is work and np.array_equal(out, ref) and np.array_equal(ref, ref.T)
+    F = np.asfortranarray(G)  # (not C-ordered: a new array, G untouched)
+    out = dense.symmetrised_difference(A, F, overwrite_g=True)
+    assert out is not F and np.array_equal(out, ref) and np.array_equal(F, G)
+
+
 def test_predict_with_a_full_drift_matrix(monkeypatch):
     model = load_model("arm7")
     L = build_layout(model.body, model.sensors, EstimationOptions())

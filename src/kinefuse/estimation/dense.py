@@ -54,15 +54,17 @@ def available() -> bool:
     return compiled.ENABLED and bool(_get())
 
 
-def predict_covariance(P: np.ndarray, n: int, dt: float, Qj: np.ndarray, b0: int, Qb: np.ndarray | None
-                       ) -> np.ndarray:
-    """``A P Aᵀ + Q`` in a new array: ``A`` the white-jerk transition of the ``n`` coordinates (states ``[θ, θ',
-    θ'']`` first, blocks of ``n``), ``Qj`` their ``(3, 3, n)`` noise blocks, and ``Qb`` (or None) the
-    parameters' drift ``Q_β / dt``, added times ``dt`` to the block from state ``b0`` on."""
+def predict_covariance(P: np.ndarray, n: int, dt: float, Qj: np.ndarray, b0: int, Qb: np.ndarray | None,
+                       overwrite: bool = False) -> np.ndarray:
+    """``A P Aᵀ + Q`` in a new array (with ``overwrite``, in ``P`` itself where it is a writable C-ordered
+    float64 array): ``A`` the white-jerk transition of the ``n`` coordinates (states ``[θ, θ', θ'']`` first,
+    blocks of ``n``), ``Qj`` their ``(3, 3, n)`` noise blocks, and ``Qb`` (or None) the parameters' drift
+    ``Q_β / dt``, added times ``dt`` to the block from state ``b0`` on."""
     Qb = np.zeros((0, 0)) if Qb is None else np.ascontiguousarray(Qb, dtype=np.float64)
     if np.ndim(Qj) != 3:
         Qj = np.broadcast_to(np.asarray(Qj)[..., None], (3, 3, n))
-    out = np.array(P, dtype=np.float64, order="C")
+    inplace = overwrite and P.dtype == np.float64 and P.flags.c_contiguous and P.flags.writeable
+    out = P if inplace else np.array(P, dtype=np.float64, order="C")
     _get()[0](out, n, float(dt), np.ascontiguousarray(Qj, dtype=np.float64), b0, Qb)
     return out
 
@@ -75,10 +77,17 @@ def predict_rows(M: np.ndarray, n: int, dt: float) -> np.ndarray:
     return out
 
 
-def symmetrised_difference(A: np.ndarray, G: np.ndarray) -> np.ndarray:
-    """``(A − G + (A − G)ᵀ) / 2`` in a new array."""
-    out = np.empty(A.shape)
-    _get()[1](np.ascontiguousarray(A), np.ascontiguousarray(G), out)
+def symmetrised_difference(A: np.ndarray, G: np.ndarray, overwrite_g: bool = False) -> np.ndarray:
+    """``(A − G + (A − G)ᵀ) / 2`` in a new array, or with ``overwrite_g`` in ``G`` itself (C-ordered; each pair of
+    entries is read before either is written): one ``N x N`` buffer fewer in the frame's working set, which at
+    ``N = 247`` (three such matrices and a few ``m x N`` ones, about 2.5 MB) is what decides whether it stays
+    in the core's own cache."""
+    A = np.ascontiguousarray(A)
+    if overwrite_g and G.flags.c_contiguous and G.flags.writeable:
+        out = G
+    else:
+        G, out = np.ascontiguousarray(G), np.empty(A.shape)
+    _get()[1](A, G, out)
     return out
 
 

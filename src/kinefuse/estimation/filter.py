@@ -386,7 +386,11 @@ def run_filter(
         disturbed = {s.name: 0 for s in sensors}
         # the chi-square quantile 1 - p, computed as the survival quantile: exact for tiny p, infinite for p = 0
         gates = {d: float(chdtri(d, options.outlier_probability)) for d in {s.tangent_dim for s in sensors}}
-        good = (X0, P0)
+        # the last consistent estimate: X and the parameters' block of P, copied (the prediction may overwrite
+        # the posterior's array in place: nothing else keeps it, unless the relinearisation's blocks do)
+        k3 = 3 * n
+        good = (X0, P0[k3:, k3:].copy())
+        in_place = not options.relinearise
         reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
         # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))
         # moved; the reported covariance adds D Dᵀ, so the error bars include what the data cannot tell.
@@ -397,7 +401,8 @@ def run_filter(
                 block = ((X.copy(), P.copy(), D.copy()), [], [])
             if k > 0:
                 dt = time[k] - time[k - 1]
-                X, P = predict(layout, X, P, dt, jerk_var, beta_rate if started else None)
+                X, P = predict(layout, X, P, dt, jerk_var, beta_rate if started else None,
+                               overwrite=in_place and P is not P0)
                 D = predict_rows(layout, D, dt)
             every = present = [(i, readings[i][k]) for i in range(len(sensors)) if present_mask[i][k]]
             left_out: list[int] = []  # sensors whose reading this frame failed its physical check
@@ -444,7 +449,9 @@ def run_filter(
                 bad_run = bad_run + 1 if per > options.divergence_nis else 0
                 if not bad_run:
                     recovered = True
-                    good = (res.X, res.P)  # the last consistent estimate: parameters not yet corrupted
+                    # the last consistent estimate: parameters not yet corrupted
+                    np.copyto(good[1], res.P[k3:, k3:])
+                    good = (res.X, good[1])
             diverged = not ok or bad_run >= options.divergence_frames or all_rejected >= options.divergence_frames
             if diverged and ok and not recovered and k - last_reinit < 5 * options.divergence_frames:
                 # inconsistent again right after a re-initialisation: the model does not fit these readings;
@@ -716,13 +723,14 @@ def _healthy(res) -> bool:
     return bool((res.P.size == 0 or res.P.diagonal().min() > 0) and np.isfinite(res.X).all())
 
 
-def _reinitialise(layout: StateLayout, X: np.ndarray, P: np.ndarray, X0: np.ndarray, P0: np.ndarray):
-    """Kinematic states back to the first-frame prior; parameters as in ``X, P`` (the last frame before the
-    inconsistent readings began, so that they did not absorb them), uncorrelated with the kinematics."""
+def _reinitialise(layout: StateLayout, X: np.ndarray, P_params: np.ndarray, X0: np.ndarray, P0: np.ndarray):
+    """Kinematic states back to the first-frame prior; parameters as in ``X`` and ``P_params`` (their block of the
+    covariance: the last frame before the inconsistent readings began, so that they did not absorb them),
+    uncorrelated with the kinematics."""
     k = 3 * layout.n
     Xn = X.copy()
     Xn[:k] = X0[:k]
-    Pn = np.zeros_like(P)
+    Pn = np.zeros_like(P0)
     Pn[:k, :k] = P0[:k, :k]
-    Pn[k:, k:] = P[k:, k:]
+    Pn[k:, k:] = P_params
     return Xn, Pn

@@ -94,10 +94,11 @@ def _jerk_noise(dt: float, jerk_var: np.ndarray) -> np.ndarray:
 
 
 def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_var: np.ndarray,
-            beta_rate: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+            beta_rate: np.ndarray | None, overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """``X̃ = A X``, ``P̃ = A P Aᵀ + Q`` (eqs. 6-7), using A's block structure (O(N²), not O(N³)).
 
-    ``beta_rate``: ``Q_β / dt``, or None to hold the parameters (no drift before start-up).
+    ``beta_rate``: ``Q_β / dt``, or None to hold the parameters (no drift before start-up). ``overwrite``: ``P̃``
+    may be made in ``P``'s own array (the caller keeps no other use of ``P``): one ``N x N`` copy and buffer fewer.
     """
     n = layout.n
     s0, s1, s2 = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
@@ -105,10 +106,10 @@ def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_v
     Qj = _jerk_noise(dt, jerk_var)
     drift = beta_rate if beta_rate is not None and beta_rate.size else None
     if dense.available():  # (the same floats, in compiled loops)
-        return Xp, dense.predict_covariance(P, n, dt, Qj, 3 * n, drift)
+        return Xp, dense.predict_covariance(P, n, dt, Qj, 3 * n, drift, overwrite)
     # A P Aᵀ in place on one copy: A on the rows (the first block first: it reads the others' old values), then
     # on the columns (the same floats as predict_rows twice)
-    Pp = P.copy()
+    Pp = P if overwrite and P.flags.writeable else P.copy()
     for M in (Pp, Pp.T):
         M[s0] += dt * M[s1] + (dt * dt / 2) * M[s2]
         M[s1] += dt * M[s2]

@@ -278,7 +278,7 @@ def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray) -> tup
     the gain ``P̃ Hᵀ S⁻¹``."""
     Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1)
     if dense.available():  # (the same floats, without the whole-matrix temporaries)
-        return Bt, dense.symmetrised_difference(P_pred, Bt @ Bt.T)
+        return Bt, dense.symmetrised_difference(P_pred, Bt @ Bt.T, overwrite_g=True)
     P = P_pred - Bt @ Bt.T
     return Bt, (P + P.T) / 2
 
