@@ -128,6 +128,7 @@ class FramePlan:
     noise: np.ndarray  # (m,) the readings' noise stds, in row order
     z: tuple[np.ndarray, ...]  # the readings of each kind: (K, 3), (K, 4), (K, 1), (K, 3), (K, 3)
     rates: bool  # a sensor of the frame reads rates (the kinematics' velocities and accelerations are needed)
+    gz: np.ndarray  # (K,) the goniometers' readings, contiguous (as the kernel takes them)
 
 
 #: the sensor types the kernel takes: per type, the kinds of its readings (0 points, 1 rotations, 2 goniometers,
@@ -250,7 +251,8 @@ def frame_plan(statics: tuple, present: list[tuple[int, np.ndarray]]) -> FramePl
     reading), in the order of the sensors the statics were made for."""
     arrays, off_cols, kinds, noise, rates = statics
     z = np.concatenate([z for _, z in present]).astype(np.float64, copy=False)
-    return FramePlan(arrays, off_cols, kinds, noise, tuple(k.readings(z) for k in kinds), rates)
+    zs = tuple(k.readings(z) for k in kinds)
+    return FramePlan(arrays, off_cols, kinds, noise, zs, rates, np.ascontiguousarray(zs[2][:, 0]))
 
 
 def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
@@ -279,18 +281,21 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
     bp = plan_of(L.body)
     f = _values(bp.slope, bp.intercept, bp.nonlinear, q[bp.coord], q, rates)
     tf = (_values(bp.tr_slope, bp.tr_intercept, bp.tr_nonlinear, q[bp.tr_coord], q, rates) if len(bp.tr_coord)
-          else (np.zeros(0),) * 4)
-    f0, f1, f2, f3 = (np.zeros(len(bp.coord)) if v is None else np.array(v, dtype=np.float64) for v in f)
-    tf0, tf1, tf2, tf3 = (np.zeros(len(bp.tr_coord)) if v is None else np.array(v, dtype=np.float64) for v in tf)
+          else (None,) * 4)
+    # (the values and first derivatives always, the higher ones only for the rates' kernel)
+    f0, f1, tf0, tf1 = (_writable(v, len(c)) for v, c in ((f[0], bp.coord), (f[1], bp.coord),
+                                                         (tf[0], bp.tr_coord), (tf[1], bp.tr_coord)))
     TT, rows = _param_map(L)
     out = _kernel(np.array(q, dtype=np.float64), offsets.reshape(-1, 3), f0, f1, tf0, tf1, *plan.body, plan.off_cols,
                   pts.key, pts.rows, pts.values(p_vec), pts.cols, pz,
-                  rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, np.array(L.body.up, dtype=np.float64),
-                  gns.key, gns.rows, gns.values(p_vec), gns.cols, np.ascontiguousarray(gz[:, 0]),
+                  rts.key, rts.rows, rts.values(p_vec), rts.cols, rz, _up(L.body),
+                  gns.key, gns.rows, gns.values(p_vec), gns.cols, plan.gz,
                   plan.noise, TT, *rows, L.nparams, L.size, bool(with_params and L.nparams))
     res, H, Ha = out[:3]
     if rates:  # inertial sensors and magnetometers (compiled apart: frames without them do not wait for them)
         R, RP, RL, p, dvec, h, u, sv = out[3:]
+        f2, f3, tf2, tf3 = (_writable(v, len(c)) for v, c in ((f[2], bp.coord), (f[3], bp.coord),
+                                                             (tf[2], bp.tr_coord), (tf[3], bp.tr_coord)))
         b = dict(zip(_BODY_ARGS, plan.body))
         kin = _rates_kernel(np.array(q, dtype=np.float64), qd, qdd, f1, f2, f3, tf1, tf2, tf3, b["segs"], b["nslot"],
                             b["slot"], b["coord"], b["ex_segs"], b["ex_index"], b["ex_coord"], b["ex_joint"],
@@ -319,6 +324,25 @@ def prepare(layout) -> None:
         present = [(i, {3: np.zeros(3), 7: np.r_[np.zeros(3), 1.0, np.zeros(3)], 4: np.r_[1.0, np.zeros(3)],
                         1: np.zeros(1)}[layout.sensors[i].dim]) for i in ids]
         evaluate(frame_plan(statics, present), layout, np.zeros(layout.size), True)
+
+
+def _writable(v, size: int) -> np.ndarray:
+    """``v`` as the kernels take it, a writable C-ordered float64 array (numba types a read-only array apart and
+    would compile the kernel again for it), without a copy where it is one already; zeros ``(size,)`` for None."""
+    if v is None:
+        return np.zeros(size)
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.flags.c_contiguous and v.flags.writeable:
+        return v  # (the kernels only read these)
+    return np.array(v, dtype=np.float64)
+
+
+def _up(body) -> np.ndarray:
+    """The body's up direction as a float64 array (cached on the body; the kernel only reads it)."""
+    out = body.__dict__.get("_compiled_up")
+    if out is None:
+        out = np.array(body.up, dtype=np.float64)
+        object.__setattr__(body, "_compiled_up", out)
+    return out
 
 
 def _prior_offsets(body) -> np.ndarray:

@@ -168,6 +168,9 @@ class _Frame:
         self.columns = (slice(0, 3 * n if self.rates else n),) + ((layout.beta,) if use_params and layout.nparams
                                                                  else ())
         self._alpha: dict[bytes, np.ndarray] = {}
+        # the gate's A = H D + ∂r/∂α of these readings at the prediction, for the D update when its Jacobian is
+        # the prediction's (set by _gate; None until then)
+        self.gate_held: np.ndarray | None = None
         self._anchor: tuple[float, np.ndarray] | None = None  # (w, w times the parameters' columns at the prediction)
 
     def anchor(self, weight: float, H_prediction: np.ndarray) -> None:
@@ -490,7 +493,10 @@ def run_filter(
             X, P = res.X, res.P
             if D.shape[1] and frame.m and frame.use_params:  # D − P Hᵀ (H D + ∂r/∂α); P Hᵀ = Bᵀ L⁻¹
                 Bt, Lc = res.gain
-                A = times_P(res.H, D, frame.columns) + frame.alpha_jacobian(X_lin)
+                if X_lin is X_pred and at_prediction and frame.gate_held is not None:  # (the gate made it)
+                    A = frame.gate_held
+                else:
+                    A = times_P(res.H, D, frame.columns) + frame.alpha_jacobian(X_lin)
                 D = D - Bt @ dtrsm(1.0, Lc, A, lower=1)
             X, P, D, flipped = reparameterise(layout, X, P, D, rblocks)
             if block is not None:
@@ -620,6 +626,8 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
     A = None
     if frame.layout.G.shape[1]:
         A = full.alpha_jacobian(X) + (times_P(Hg, D, full.columns) if D is not None and D.shape[1] else 0.0)
+    if full is frame and D is not None:  # (the same A, that of the readings kept, serves the D update)
+        frame.gate_held = A
     dropped: list[int] = []
     for d, (sensors, idx) in gated.items():  # every sensor of one dimension in one batch; idx: (k, d) rows
         if M is not None and dense.available():  # (the same, by a d x d Cholesky factor each, compiled)
@@ -640,6 +648,8 @@ def _gate(frame: _Frame, X: np.ndarray, P: np.ndarray, gates: dict[int, float], 
     kept = frame.without(set(dropped))
     keep = np.concatenate([np.arange(rows.start, rows.stop) for i, rows in frame.rows if i not in dropped] + [[]])
     keep = keep.astype(int)
+    if frame.gate_held is not None:
+        kept.gate_held = A[keep]
     at_x = (r[keep], H[keep], HP[keep]) if M is None else (r[keep], H[keep], HP[keep], M[np.ix_(keep, keep)])
     return kept, at_x, dropped, None if with_params is None else tuple(a[keep] for a in with_params)
 
