@@ -618,3 +618,36 @@ def test_the_results_gain_factors_give_the_posteriors_P_Ht(seed):
         K = Bt @ solve_triangular(L, np.eye(L.shape[0]), lower=True)
         # (to the rounding of P = P̃ − BᵀB, whose cancellation P Hᵀ carries: about 1e-9 of the largest entry)
         np.testing.assert_allclose(K, res.P @ res.H.T, rtol=0, atol=1e-8 * np.abs(K).max())
+
+
+def test_the_d_update_from_the_gates_held_jacobian_is_the_recomputed_one(monkeypatch):
+    """The filter's D update (``D − Bᵀ L⁻¹ (H D + ∂r/∂α)``) takes the gate's ``H D + ∂r/∂α`` when its Jacobian is
+    the prediction's: fullbody from markers, 0.5 s, with an outlier dropped by the gate in some frames, gives the
+    same floats as with every frame's product made again (the gate's kept from no frame)."""
+    import kinefuse.estimation.filter as kf
+    from kinefuse.api import estimate
+    from kinefuse.io.recording import Recording
+    from kinefuse.sensors import load_model
+    from kinefuse.sim.simulate import SimOptions, simulate
+
+    model = load_model("fullbody")
+    sim = simulate(model, SimOptions(duration=0.5, rate=100, seed=3))
+    rec = sim.recording
+    name = next(s.name for s in model.sensors if s.kind == "marker")
+    values = rec.values.copy()
+    values[20::9, rec.columns.index(f"{name}.x")] += 0.3  # (30 cm off: far outside the gate, dropped)
+    rec = Recording(rec.time, rec.columns, values)
+    a = estimate(model, rec)
+    assert a.summary["rejected"].get(name, 0) >= 3
+    gate, used = kf._gate, []
+
+    def without_held(*args, **kwargs):
+        out = gate(*args, **kwargs)
+        used.append(out[0].gate_held is not None)
+        out[0].gate_held = None
+        return out
+
+    monkeypatch.setattr(kf, "_gate", without_held)
+    b = estimate(model, rec)
+    assert sum(used) > 40  # (the gate had made it for most frames)
+    assert np.array_equal(a.output.mean, b.output.mean) and np.array_equal(a.output.std, b.output.std)
