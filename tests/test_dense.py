@@ -89,6 +89,14 @@ def test_posterior_in_place_is_the_new_arrays_floats():
     F = np.asfortranarray(G)  # (not C-ordered: a new array, G untouched)
     out = dense.symmetrised_difference(A, F, overwrite_g=True)
     assert out is not F and np.array_equal(out, ref) and np.array_equal(F, G)
+    # the Woodbury posterior with Bᵀ solved in H P̃'s own array: the same Bᵀ and P
+    H = rng.standard_normal((9, 40))
+    HP = H @ A
+    L = np.linalg.cholesky(HP @ H.T + np.eye(9))
+    Bt, P = woodbury_posterior(A, HP, L)
+    work = HP.copy()
+    Bt2, P2 = woodbury_posterior(A, work, L, overwrite_hp=True)
+    assert np.shares_memory(Bt2, work) and np.array_equal(Bt2, Bt) and np.array_equal(P2, P)
 
 
 def test_predict_with_a_full_drift_matrix(monkeypatch):

@@ -438,7 +438,8 @@ def run_filter(
             try:
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
                                  covariance_at_prediction=at_prediction, linearise_last_step=at_prediction,
-                                 stop_on_contraction=at_prediction, chord=at_prediction, columns=frame.columns)
+                                 stop_on_contraction=at_prediction, chord=at_prediction, columns=frame.columns,
+                                 overwrite_initial=True)
                 ok = _healthy(res)
                 if ok and reinit_now and screened:
                     res, frame, left_out = _rescreen(layout, X, P, D, res, frame, started, screened, iters,

@@ -124,11 +124,13 @@ def map_update(
     step_tolerance: float = 0.1, lambda0: float = 0.0, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
     linearise_last_step: bool = False, stop_on_contraction: bool = False, chord: bool = False,
-    columns: tuple[slice, ...] | None = None,
+    columns: tuple[slice, ...] | None = None, overwrite_initial: bool = False,
 ) -> UpdateResult:
     """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item and
     ``H P̃ Hᵀ`` as a fourth. ``columns``: the column blocks in which ``measure``'s Jacobians may be nonzero (the
-    products with them take only those, :func:`times_P`; None: all). ``covariance_at_prediction``: evaluate
+    products with them take only those, :func:`times_P`; None: all). ``overwrite_initial``: ``initial``'s
+    ``H P̃`` may be overwritten (by the posterior's ``Bᵀ``; the filter does not use it again), as the products
+    made here are. ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``).
 
@@ -167,7 +169,8 @@ def map_update(
     x = X_pred.copy()
     y = np.zeros_like(X_pred)
     H0 = H
-    HP = initial[2] if initial is not None and len(initial) > 2 else times_P(H, P_pred, columns)
+    given = initial is not None and len(initial) > 2
+    HP = initial[2] if given else times_P(H, P_pred, columns)
     HP0 = HP
     # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
     M = initial[3] if initial is not None and len(initial) > 3 else times_Ht(HP, H, columns)
@@ -263,20 +266,24 @@ def map_update(
     if covariance_at_prediction:
         H, HP = H0, HP0
         L = c0  # the factor of S = H P̃ Hᵀ + I at the prediction, computed above (its lower triangle)
+        mine = overwrite_initial or not given
     else:
         HP = times_P(H, P_pred, columns)
         L = np.linalg.cholesky(times_Ht(HP, H, columns) + np.eye(r.size))
-    Bt, P = woodbury_posterior(P_pred, HP, L)
+        mine = True
+    Bt, P = woodbury_posterior(P_pred, HP, L, overwrite_hp=mine)
     return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r, (Bt, L))
 
 
-def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray, overwrite_hp: bool = False
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """``(Bᵀ, P)``: the posterior ``P = P̃ − Bᵀ B`` (symmetrised) with ``B = L⁻¹ H P̃``, ``L`` the lower factor of
     ``H P̃ Hᵀ + I`` (in its lower triangle; the upper one is not read) and ``HP = H P̃`` (whitened ``H``). ``Bᵀ`` is
     solved from the right on ``(H P̃)ᵀ``: that transpose of the C-ordered ``H P̃`` is Fortran-ordered, so BLAS
     takes it without the copy that ``solve_triangular(L, H P̃)`` makes (half the time at N = 247). ``Bᵀ L⁻¹`` is
-    the gain ``P̃ Hᵀ S⁻¹``."""
-    Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1)
+    the gain ``P̃ Hᵀ S⁻¹``. ``overwrite_hp``: ``Bᵀ`` is solved in ``HP``'s own array (where it is C-ordered), one
+    ``m x N`` buffer and copy fewer."""
+    Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1, overwrite_b=int(overwrite_hp))
     if dense.available():  # (the same floats, without the whole-matrix temporaries)
         return Bt, dense.symmetrised_difference(P_pred, Bt @ Bt.T, overwrite_g=True)
     P = P_pred - Bt @ Bt.T
