@@ -55,12 +55,13 @@ Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """``X -> (r_w, H_w)``: whitened residuals ``V^{-1/2} r`` (m,) and Jacobian ``V^{-1/2} H`` (m, N)."""
 
 
-def _cholesky(S: np.ndarray) -> np.ndarray:
+def _cholesky(S: np.ndarray, overwrite: bool = False) -> np.ndarray:
     """The lower Cholesky factor of ``S`` in the lower triangle of a copy (the upper triangle is ``S``'s), by
     LAPACK's dpotrf directly: scipy's ``cho_factor`` adds checks and wrapping that cost about as much as the
     factorisation itself at these sizes (m of 20 to 150), and an update makes three or four of them. Raises
-    ``LinAlgError`` where ``S`` is not positive definite, as ``cho_factor`` does."""
-    c, info = dpotrf(S, lower=1, clean=0)
+    ``LinAlgError`` where ``S`` is not positive definite, as ``cho_factor`` does. ``overwrite``: in ``S`` itself
+    where it is Fortran-ordered (no copy)."""
+    c, info = dpotrf(S, lower=1, clean=0, overwrite_a=int(overwrite))
     if info != 0:
         raise np.linalg.LinAlgError(f"{info}-th leading minor not positive definite" if info > 0 else
                                     f"dpotrf: illegal value in argument {-info}")
@@ -174,14 +175,15 @@ def map_update(
     HP0 = HP
     # H P̃ Hᵀ of the current H (kept through rejected steps, which change only the damping)
     M = initial[3] if initial is not None and len(initial) > 3 else times_Ht(HP, H, columns)
-    S0 = M.copy()
+    S0 = np.array(M, order="F")  # (a copy in LAPACK's order: factored in place)
     S0.flat[:: r.size + 1] += 1.0  # (+ I)
     if not np.isfinite(S0).all():  # (checked once: every later matrix is built from this one's input)
         raise ValueError("array must not contain infs or NaNs")
-    c0 = _cholesky(S0)
+    S_diag = np.diag(S0).copy()
+    c0 = _cholesky(S0, overwrite=True)
     M0 = M  # (a step with λ = 0 and the prediction's step matrix takes c0 itself: S = M0 + I)
     nis = float(r @ _cho_solve(c0, r))
-    innovation, S_diag = r.copy(), np.diag(S0).copy()
+    innovation = r.copy()
     cost = float(r @ r)
     lam = lambda0
     status = Status.MAX_ITERATIONS
