@@ -160,6 +160,7 @@ class _Frame:
         self.layout, self.present, self.use_params, self.whiten = layout, present, use_params, whiten
         st = _frame_statics(layout, tuple(i for i, _ in present))
         self.plan, self.noise, self.rates, self.rows, self.by_dim = st.plan, st.noise, st.rates, st.rows, st.by_dim
+        self.statics = st  # (the same object for every frame of these sensors: what callers may key a cache by)
         self.compiled = None if st.compiled is None else compiled.frame_plan(st.compiled, present)
         self.m = len(st.noise)
         # the column blocks in which the Jacobian may be nonzero: the coordinates (with the rates and accelerations
@@ -370,6 +371,7 @@ def run_filter(
                     for g in groups]
         acc_res, acc_inn = np.zeros(len(keys)), np.zeros(len(keys))
         acc_n = np.zeros(len(keys), dtype=np.int64)
+        ids_of: dict = {}  # a frame's statics -> the residual group of each of its rows
         balls = ball_blocks(body)
         ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
         ball_idx = np.array(list(balls.values()), dtype=np.int64).reshape(-1, 3)
@@ -532,7 +534,11 @@ def run_filter(
             status.append(res.status.name)
             nis[k], dof[k] = res.nis, frame.m
             if frame.m:
-                ids = np.concatenate([group_of[i] for i, _ in frame.present])
+                ids = ids_of.get(frame.statics)  # (most frames have the same sensors)
+                if ids is None:
+                    if len(ids_of) >= 256:  # (bounded, as the statics' own cache: it keeps them alive)
+                        ids_of.pop(next(iter(ids_of)))
+                    ids = ids_of[frame.statics] = np.concatenate([group_of[i] for i, _ in frame.present])
                 r_w, inn, S_diag = frame.unwhiten(res.r), frame.unwhiten(res.innovation), res.S_diag
                 if frame.whiten is not None:  # each reading's own residuals and innovation variance
                     S_diag = frame.unwhiten_diag(res.H @ P_pred @ res.H.T + np.eye(frame.m))
