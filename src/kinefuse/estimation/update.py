@@ -214,8 +214,12 @@ def map_update(
                 status = Status.STALLED
                 break
         HPg = HP @ g
-        t = _cho_solve(cS, HPg) / a
-        dy = (g - Hs.T @ t) / a
+        t = _cho_solve(cS, HPg)
+        if a != 1.0:  # (damped; the usual step is not, and x / 1 is x exactly)
+            t /= a
+        dy = g - Hs.T @ t
+        if a != 1.0:
+            dy /= a
         dx = P_pred @ dy
         x_new, y_new = x + dx, y + dy
         step = float(np.sqrt(max(dy @ dx, 0.0)))
