@@ -79,9 +79,9 @@ def predict_rows(M: np.ndarray, n: int, dt: float) -> np.ndarray:
 
 def symmetrised_difference(A: np.ndarray, G: np.ndarray, overwrite_g: bool = False) -> np.ndarray:
     """``(A − G + (A − G)ᵀ) / 2`` in a new array, or with ``overwrite_g`` in ``G`` itself (C-ordered; each pair of
-    entries is read before either is written): one ``N x N`` buffer fewer in the frame's working set, which at
-    ``N = 247`` (three such matrices and a few ``m x N`` ones, about 2.5 MB) is what decides whether it stays
-    in the core's own cache."""
+    entries is read before either is written): one ``N x N`` buffer fewer in a frame's working set (at ``N =
+    247`` a frame keeps two or three such matrices and a few ``m x N`` ones, near the 2 MB of a core's own
+    cache on this machine)."""
     A = np.ascontiguousarray(A)
     if overwrite_g and G.flags.c_contiguous and G.flags.writeable:
         out = G
