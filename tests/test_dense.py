@@ -78,17 +78,23 @@ def test_predict_in_place_is_the_copys_floats(monkeypatch):
         assert not np.array_equal(ref, P)
 
 
-def test_posterior_in_place_is_the_new_arrays_floats():
+def test_posterior_from_one_triangle_is_the_whole_forms_floats():
+    """``symmetrised_difference`` reads only ``G``'s lower triangle (``dsyrk``'s) and gives the floats of ``(A − G
+    + (A − G)ᵀ) / 2`` on the symmetric ``G``, in ``G``'s own array where it is Fortran-ordered; a C-ordered
+    ``G`` is left as it is."""
     rng = np.random.default_rng(6)
     A, B = _spd(rng, 40), rng.standard_normal((40, 9))
-    G = B @ B.T
-    ref = dense.symmetrised_difference(A, G)
-    work = G.copy()
-    out = dense.symmetrised_difference(A, work, overwrite_g=True)
-    assert out is work and np.array_equal(out, ref) and np.array_equal(ref, ref.T)
-    F = np.asfortranarray(G)  # (not C-ordered: a new array, G untouched)
-    out = dense.symmetrised_difference(A, F, overwrite_g=True)
-    assert out is not F and np.array_equal(out, ref) and np.array_equal(F, G)
+    G = np.tril(B @ B.T)
+    G = G + np.tril(G, -1).T  # (exactly symmetric)
+    ref = (A - G + (A - G).T) / 2
+    work = np.asfortranarray(G)
+    work[np.triu_indices(40, 1)] = np.nan  # (never read)
+    out = dense.symmetrised_difference(A, work)
+    assert np.shares_memory(out, work) and out.flags.c_contiguous
+    assert np.array_equal(out, ref) and np.array_equal(out, out.T)
+    C = np.ascontiguousarray(G)
+    out = dense.symmetrised_difference(A, C)
+    assert not np.shares_memory(out, C) and np.array_equal(out, ref) and np.array_equal(C, G)
     # the Woodbury posterior with Bᵀ solved in H P̃'s own array: the same Bᵀ and P
     H = rng.standard_normal((9, 40))
     HP = H @ A

@@ -270,7 +270,7 @@ def evaluate(plan: FramePlan, layout, X: np.ndarray, with_params: bool
     offsets[L.params.offset_flat] = p_vec[: len(L.params.offset_flat)]
     if not math.isfinite(q.sum() + offsets.sum()):
         return None
-    (pts, rts, gns, gys, acs, mgs), (pz, rz, gz, gyz, acz, mgz) = plan.kinds, plan.z
+    (pts, rts, gns, gys, acs, mgs), (pz, rz, _, gyz, acz, mgz) = plan.kinds, plan.z
     rates = plan.rates or bool(mgs.key.size)  # (the magnetometers' rows are the inertial kernel's)
     if rates:
         qd, qdd = np.array(X[n:2 * n]), np.array(X[2 * n:3 * n])

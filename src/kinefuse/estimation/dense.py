@@ -2,8 +2,8 @@
 
 - With the same floats as their array forms, bit for bit: the prediction ``A P Aᵀ + Q`` and ``A X``, ``A D``
   (:func:`predict_covariance`, :func:`predict_rows`; :mod:`.process`) and the symmetrised posterior
-  ``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B`` (:func:`symmetrised_difference`;
-  :func:`.update.woodbury_posterior`). These are a few passes over an ``N x N`` matrix, which numpy makes as
+  ``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B``, of which it reads the lower triangle that ``dsyrk`` makes
+  (:func:`symmetrised_difference`; :func:`.update.woodbury_posterior`). These are a few passes over an ``N x N`` matrix, which numpy makes as
   several whole-matrix temporaries, some over strided (transposed or column) views: at ``N = 247`` (the built-in
   ``fullbody``) they were 0.2 and 0.15 ms of a 2.9 ms frame (line-profiled), against 0.05 and 0.07 ms here
   (timed alone). Every entry is computed by the same floating-point operations in the same order (numba does not
@@ -43,7 +43,7 @@ def _get():
             # (_predict_rows compiled first: _predict_cov calls it, and numba resolves the call when compiling)
             _predict_rows = numba.njit(cache=True, nogil=True)(_predict_rows)
             _kernels = tuple(numba.njit(cache=True, nogil=True)(f)
-                             for f in (_predict_cov, _sym_sub, _report, _block_nis)) + (_predict_rows,)
+                             for f in (_predict_cov, _sym_sub_upper, _report, _block_nis)) + (_predict_rows,)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernels = False
     return _kernels
@@ -77,18 +77,18 @@ def predict_rows(M: np.ndarray, n: int, dt: float) -> np.ndarray:
     return out
 
 
-def symmetrised_difference(A: np.ndarray, G: np.ndarray, overwrite_g: bool = False) -> np.ndarray:
-    """``(A − G + (A − G)ᵀ) / 2`` in a new array, or with ``overwrite_g`` in ``G`` itself (C-ordered; each pair of
-    entries is read before either is written): one ``N x N`` buffer fewer in a frame's working set (at ``N =
-    247`` a frame keeps two or three such matrices and a few ``m x N`` ones, near the 2 MB of a core's own
-    cache on this machine)."""
+def symmetrised_difference(A: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """``(A − G + (A − G)ᵀ) / 2`` for a symmetric ``G`` of which only the lower triangle is read (as LAPACK's
+    ``dsyrk`` leaves it, Fortran-ordered), in ``G``'s own array where it is Fortran-ordered and writable (else in
+    a new one). Each pair of entries comes from the same two differences, ``v = ((A_ij − g) + (A_ji − g)) / 2``
+    with ``g = G_ij``: on a ``G`` that is exactly symmetric these are the floats of ``(A − G + (A − G)ᵀ) / 2``."""
     A = np.ascontiguousarray(A)
-    if overwrite_g and G.flags.c_contiguous and G.flags.writeable:
-        out = G
+    if G.flags.f_contiguous and G.flags.writeable:
+        Gt = out = G.T  # (C-ordered: G's lower triangle is its upper one, read before written)
     else:
-        G, out = np.ascontiguousarray(G), np.empty(A.shape)
-    _get()[1](A, G, out)
-    return out
+        Gt, out = np.ascontiguousarray(G.T), np.empty(A.shape)
+    _get()[1](A, Gt, out)
+    return out  # (C-ordered either way: in place, the view G.T of the symmetric result)
 
 
 def report_rows(rows: tuple[np.ndarray, np.ndarray, np.ndarray], T_alpha: np.ndarray, p_mean: np.ndarray,
@@ -136,12 +136,14 @@ def _predict_cov(M, n, dt, Qj, b0, Qb):
             M[b0 + i, b0 + j] += Qb[i, j] * dt
 
 
-def _sym_sub(A, G, out):
-    """``out = (A − G + (A − G)ᵀ) / 2``, each pair of entries from the same two differences."""
+def _sym_sub_upper(A, Gt, out):
+    """``out = (A − G + (A − G)ᵀ) / 2`` with ``G``'s entry ``(i, j)``, ``i ≥ j``, read from ``Gt[j, i]`` only (each
+    before it is written: ``out`` may be ``Gt``)."""
     N = A.shape[0]
     for i in range(N):
         for j in range(i + 1):
-            v = ((A[i, j] - G[i, j]) + (A[j, i] - G[j, i])) / 2
+            g = Gt[j, i]
+            v = ((A[i, j] - g) + (A[j, i] - g)) / 2
             out[i, j] = v
             out[j, i] = v
 

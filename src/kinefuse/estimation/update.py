@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.linalg.blas import dtrsm
+from scipy.linalg.blas import dsyrk, dtrsm
 from scipy.linalg.lapack import dpotrf, dpotrs
 
 from . import dense
@@ -288,11 +288,15 @@ def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray, overwr
     solved from the right on ``(H P̃)ᵀ``: that transpose of the C-ordered ``H P̃`` is Fortran-ordered, so BLAS
     takes it without the copy that ``solve_triangular(L, H P̃)`` makes (half the time at N = 247). ``Bᵀ L⁻¹`` is
     the gain ``P̃ Hᵀ S⁻¹``. ``overwrite_hp``: ``Bᵀ`` is solved in ``HP``'s own array (where it is C-ordered), one
-    ``m x N`` buffer and copy fewer."""
+    ``m x N`` buffer and copy fewer. ``Bᵀ B`` is made by BLAS's ``dsyrk``, its lower triangle only, and the
+    posterior is made in its array."""
     Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1, overwrite_b=int(overwrite_hp))
+    # Bᵀ B's lower triangle by dsyrk (numpy's Bt @ Bt.T makes the same syrk call and then mirrors the triangle)
+    G = dsyrk(1.0, Bt, lower=1)
     if dense.available():  # (the same floats, without the whole-matrix temporaries)
-        return Bt, dense.symmetrised_difference(P_pred, Bt @ Bt.T, overwrite_g=True)
-    P = P_pred - Bt @ Bt.T
+        return Bt, dense.symmetrised_difference(P_pred, G)
+    G = np.tril(G) + np.tril(G, -1).T
+    P = P_pred - G
     return Bt, (P + P.T) / 2
 
 
