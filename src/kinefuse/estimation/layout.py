@@ -69,19 +69,20 @@ class StateLayout:
     # the prior mean that carries the static's estimate
     alpha_factor: np.ndarray | None = None
 
-    @property
+    # (cached: the layout and its body are immutable, and a frame reads these a few dozen times)
+    @cached_property
     def n(self) -> int:
         return self.body.ncoords
 
-    @property
+    @cached_property
     def nparams(self) -> int:
         return self.N.shape[1]
 
-    @property
+    @cached_property
     def size(self) -> int:
         return 3 * self.n + self.nparams
 
-    @property
+    @cached_property
     def beta(self) -> slice:
         return slice(3 * self.n, self.size)
 
