@@ -78,24 +78,39 @@ def test_predict_in_place_is_the_copys_floats(monkeypatch):
         assert not np.array_equal(ref, P)
 
 
-def test_posterior_from_one_triangle_is_the_whole_forms_floats():
-    """``symmetrised_difference`` reads only ``G``'s lower triangle (``dsyrk``'s) and gives the floats of ``(A − G
-    + (A − G)ᵀ) / 2`` on the symmetric ``G``, in ``G``'s own array where it is Fortran-ordered; a C-ordered
-    ``G`` is left as it is."""
+@pytest.mark.parametrize("N, m", [(247, 117), (70, 9), (1, 1)])
+def test_posterior_in_place_is_the_symmetrised_difference(monkeypatch, N, m):
+    """``posterior_in_place`` (``G = Bᵀ B`` by panels of columns, its lower triangle) gives the same floats
+    compiled and on the array path, in ``P``'s own array, exactly symmetric, and ``(P − G + (P − G)ᵀ) / 2`` to
+    rounding; the Woodbury posterior made in ``P̃``'s array (``overwrite_prediction``) is the one made in a copy."""
+    rng = np.random.default_rng(N + m)
+    A, Bt = _spd(rng, N), np.asfortranarray(rng.standard_normal((N, m)) / np.sqrt(m))
+    G = Bt @ Bt.T
+    works = []
+
+    def f():
+        works.append(A.copy())
+        return dense.posterior_in_place(works[-1], Bt)
+
+    a, b = _both(monkeypatch, f)
+    assert a is works[0] and b is works[1]
+    assert np.array_equal(a, b) and np.array_equal(a, a.T)
+    np.testing.assert_allclose(a, (A - G + (A - G).T) / 2, rtol=1e-13, atol=1e-14)
+    H = rng.standard_normal((m, N))
+    HP = H @ A
+    L = np.linalg.cholesky(HP @ H.T + np.eye(m))
+    A0 = A.copy()
+    Bt1, P1 = woodbury_posterior(A, HP, L)
+    assert not np.shares_memory(P1, A) and np.array_equal(A, A0)  # (P̃ left as it was)
+    work = A.copy()
+    Bt2, P2 = woodbury_posterior(work, HP, L, overwrite_prediction=True)
+    assert P2 is work and np.array_equal(P2, P1) and np.array_equal(Bt2, Bt1)
+
+
+def test_the_woodbury_posterior_with_bt_in_hps_array():
+    """``overwrite_hp``: ``Bᵀ`` solved in ``H P̃``'s own array gives the same ``Bᵀ`` and ``P``."""
     rng = np.random.default_rng(6)
-    A, B = _spd(rng, 40), rng.standard_normal((40, 9))
-    G = np.tril(B @ B.T)
-    G = G + np.tril(G, -1).T  # (exactly symmetric)
-    ref = (A - G + (A - G).T) / 2
-    work = np.asfortranarray(G)
-    work[np.triu_indices(40, 1)] = np.nan  # (never read)
-    out = dense.symmetrised_difference(A, work)
-    assert np.shares_memory(out, work) and out.flags.c_contiguous
-    assert np.array_equal(out, ref) and np.array_equal(out, out.T)
-    C = np.ascontiguousarray(G)
-    out = dense.symmetrised_difference(A, C)
-    assert not np.shares_memory(out, C) and np.array_equal(out, ref) and np.array_equal(C, G)
-    # the Woodbury posterior with Bᵀ solved in H P̃'s own array: the same Bᵀ and P
+    A = _spd(rng, 40)
     H = rng.standard_normal((9, 40))
     HP = H @ A
     L = np.linalg.cholesky(HP @ H.T + np.eye(9))

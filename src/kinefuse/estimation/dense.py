@@ -2,8 +2,8 @@
 
 - With the same floats as their array forms, bit for bit: the prediction ``A P Aᵀ + Q`` and ``A X``, ``A D``
   (:func:`predict_covariance`, :func:`predict_rows`; :mod:`.process`) and the symmetrised posterior
-  ``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B``, of which it reads the lower triangle that ``dsyrk`` makes
-  (:func:`symmetrised_difference`; :func:`.update.woodbury_posterior`). These are a few passes over an ``N x N`` matrix, which numpy makes as
+  ``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B``, made in ``P̃``'s array a panel of ``G`` at a time
+  (:func:`posterior_in_place`; :func:`.update.woodbury_posterior`). These are a few passes over an ``N x N`` matrix, which numpy makes as
   several whole-matrix temporaries, some over strided (transposed or column) views: at ``N = 247`` (the built-in
   ``fullbody``) they were 0.2 and 0.15 ms of a 2.9 ms frame (line-profiled), against 0.05 and 0.07 ms here
   (timed alone). Every entry is computed by the same floating-point operations in the same order (numba does not
@@ -26,8 +26,8 @@ import numpy as np
 
 from . import compiled
 
-#: (predict, symmetrised difference, report, blocks' NIS, predicted rows) once built; False without numba or a
-#: cache locator
+#: (predict, the posterior's panel, report, blocks' NIS, predicted rows) once built; False without numba or a cache
+#: locator
 _kernels = None
 
 
@@ -43,7 +43,7 @@ def _get():
             # (_predict_rows compiled first: _predict_cov calls it, and numba resolves the call when compiling)
             _predict_rows = numba.njit(cache=True, nogil=True)(_predict_rows)
             _kernels = tuple(numba.njit(cache=True, nogil=True)(f)
-                             for f in (_predict_cov, _sym_sub_upper, _report, _block_nis)) + (_predict_rows,)
+                             for f in (_predict_cov, _sub_panel, _report, _block_nis)) + (_predict_rows,)
         except RuntimeError:  # "cannot cache function ...: no locator available"
             _kernels = False
     return _kernels
@@ -77,18 +77,34 @@ def predict_rows(M: np.ndarray, n: int, dt: float) -> np.ndarray:
     return out
 
 
-def symmetrised_difference(A: np.ndarray, G: np.ndarray) -> np.ndarray:
-    """``(A − G + (A − G)ᵀ) / 2`` for a symmetric ``G`` of which only the lower triangle is read (as LAPACK's
-    ``dsyrk`` leaves it, Fortran-ordered), in ``G``'s own array where it is Fortran-ordered and writable (else in
-    a new one). Each pair of entries comes from the same two differences, ``v = ((A_ij − g) + (A_ji − g)) / 2``
-    with ``g = G_ij``: on a ``G`` that is exactly symmetric these are the floats of ``(A − G + (A − G)ᵀ) / 2``."""
-    A = np.ascontiguousarray(A)
-    if G.flags.f_contiguous and G.flags.writeable:
-        Gt = out = G.T  # (C-ordered: G's lower triangle is its upper one, read before written)
-    else:
-        Gt, out = np.ascontiguousarray(G.T), np.empty(A.shape)
-    _get()[1](A, Gt, out)
-    return out  # (C-ordered either way: in place, the view G.T of the symmetric result)
+PANEL = 32
+"""columns of ``G = Bᵀ B`` made at a time by :func:`posterior_in_place` (one gemm each, into a buffer of at most
+``N x PANEL``); 32 was the fastest of 16-128 at ``N = 247``, ``m = 117``, and as fast as one ``dsyrk`` followed
+by a pass over the whole ``G``, timed alone"""
+
+
+def posterior_in_place(P: np.ndarray, Bt: np.ndarray) -> np.ndarray:
+    """``P ← (P − G + (P − G)ᵀ) / 2`` with ``G = Bᵀ B`` (``Bt`` is ``Bᵀ``, ``N x m``), in ``P``'s own array (C-ordered
+    float64, which it returns): ``G`` is made :data:`PANEL` columns at a time, its lower triangle only, and each
+    pair of entries of ``P`` is read before either is written, so no ``N x N`` matrix besides ``P`` is made.
+    Compiled, or on the array path with the same floats: each pair ``v = ((P_ij − g) + (P_ji − g)) / 2`` with
+    ``g = G_ij`` (``i ≥ j``) from the same panel product."""
+    N = P.shape[0]
+    kernel = _get()[1] if available() else _panel_array
+    for j0 in range(0, N, PANEL):
+        j1 = min(N, j0 + PANEL)
+        kernel(P, Bt[j0:] @ Bt[j0:j1].T, j0, j1)
+    return P
+
+
+def _panel_array(P, Gp, j0, j1):
+    """:func:`_sub_panel` with arrays (the reference and the fallback)."""
+    i, j = np.broadcast_arrays(np.arange(j0, P.shape[0])[:, None], np.arange(j0, j1)[None, :])
+    low = i >= j
+    i, j, g = i[low], j[low], Gp[low]
+    v = ((P[i, j] - g) + (P[j, i] - g)) / 2
+    P[i, j] = v
+    P[j, i] = v
 
 
 def report_rows(rows: tuple[np.ndarray, np.ndarray, np.ndarray], T_alpha: np.ndarray, p_mean: np.ndarray,
@@ -136,16 +152,17 @@ def _predict_cov(M, n, dt, Qj, b0, Qb):
             M[b0 + i, b0 + j] += Qb[i, j] * dt
 
 
-def _sym_sub_upper(A, Gt, out):
-    """``out = (A − G + (A − G)ᵀ) / 2`` with ``G``'s entry ``(i, j)``, ``i ≥ j``, read from ``Gt[j, i]`` only (each
-    before it is written: ``out`` may be ``Gt``)."""
-    N = A.shape[0]
-    for i in range(N):
-        for j in range(i + 1):
-            g = Gt[j, i]
-            v = ((A[i, j] - g) + (A[j, i] - g)) / 2
-            out[i, j] = v
-            out[j, i] = v
+def _sub_panel(P, Gp, j0, j1):
+    """In place on ``P``: each pair ``(i, j)``, ``(j, i)`` with ``j0 ≤ j < j1``, ``i ≥ j`` becomes ``((P_ij − g) +
+    (P_ji − g)) / 2``, ``g = Gp[i − j0, j − j0]`` (the panel ``G[j0:, j0:j1]``); both read before either is
+    written, and no other panel reads them."""
+    N = P.shape[0]
+    for i in range(j0, N):
+        for j in range(j0, min(i + 1, j1)):
+            g = Gp[i - j0, j - j0]
+            v = ((P[i, j] - g) + (P[j, i] - g)) / 2
+            P[i, j] = v
+            P[j, i] = v
 
 
 def _report(indptr, indices, data, Ta, pm, X, P, D, n3, mean, std, balls, out):

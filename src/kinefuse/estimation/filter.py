@@ -391,8 +391,9 @@ def run_filter(
         disturbed = {s.name: 0 for s in sensors}
         # the chi-square quantile 1 - p, computed as the survival quantile: exact for tiny p, infinite for p = 0
         gates = {d: float(chdtri(d, options.outlier_probability)) for d in {s.tangent_dim for s in sensors}}
-        # the last consistent estimate: X and the parameters' block of P, copied (the prediction may overwrite
-        # the posterior's array in place: nothing else keeps it, unless the relinearisation's blocks do)
+        # the last consistent estimate: X and the parameters' block of P, copied (the prediction is made in the
+        # posterior's array and the posterior in the prediction's: nothing else keeps them, unless the
+        # relinearisation's blocks do, or a decorrelated frame's report reads P̃ after the update)
         k3 = 3 * n
         good = (X0, P0[k3:, k3:].copy())
         in_place = not options.relinearise
@@ -441,7 +442,8 @@ def run_filter(
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
                                  covariance_at_prediction=at_prediction, linearise_last_step=at_prediction,
                                  stop_on_contraction=at_prediction, chord=at_prediction, columns=frame.columns,
-                                 overwrite_initial=True)
+                                 overwrite_initial=True, overwrite_prediction=in_place and not reinit_now
+                                 and frame.whiten is None and P is not P0)
                 ok = _healthy(res)
                 if ok and reinit_now and screened:
                     res, frame, left_out = _rescreen(layout, X, P, D, res, frame, started, screened, iters,

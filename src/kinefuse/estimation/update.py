@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.linalg.blas import dsyrk, dtrsm
+from scipy.linalg.blas import dtrsm
 from scipy.linalg.lapack import dpotrf, dpotrs
 
 from . import dense
@@ -125,13 +125,14 @@ def map_update(
     step_tolerance: float = 0.1, lambda0: float = 0.0, keep_log: bool = False,
     initial: tuple[np.ndarray, ...] | None = None, covariance_at_prediction: bool = False,
     linearise_last_step: bool = False, stop_on_contraction: bool = False, chord: bool = False,
-    columns: tuple[slice, ...] | None = None, overwrite_initial: bool = False,
+    columns: tuple[slice, ...] | None = None, overwrite_initial: bool = False, overwrite_prediction: bool = False,
 ) -> UpdateResult:
     """``initial``: ``measure(X_pred)`` if the caller has it already, optionally with ``H P̃`` as a third item and
     ``H P̃ Hᵀ`` as a fourth. ``columns``: the column blocks in which ``measure``'s Jacobians may be nonzero (the
     products with them take only those, :func:`times_P`; None: all). ``overwrite_initial``: ``initial``'s
     ``H P̃`` may be overwritten (by the posterior's ``Bᵀ``; the filter does not use it again), as the products
-    made here are. ``covariance_at_prediction``: evaluate
+    made here are; ``overwrite_prediction``: ``P_pred``'s array may become the posterior's (the caller does not
+    use ``P̃`` after the update). ``covariance_at_prediction``: evaluate
     the Jacobian of the posterior information at ``X_pred`` instead of the optimum (see
     ``EstimationOptions.information_at``).
 
@@ -277,27 +278,24 @@ def map_update(
         HP = times_P(H, P_pred, columns)
         L = np.linalg.cholesky(times_Ht(HP, H, columns) + np.eye(r.size))
         mine = True
-    Bt, P = woodbury_posterior(P_pred, HP, L, overwrite_hp=mine)
+    Bt, P = woodbury_posterior(P_pred, HP, L, overwrite_hp=mine, overwrite_prediction=overwrite_prediction)
     return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r, (Bt, L))
 
 
-def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray, overwrite_hp: bool = False
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray, overwrite_hp: bool = False,
+                       overwrite_prediction: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """``(Bᵀ, P)``: the posterior ``P = P̃ − Bᵀ B`` (symmetrised) with ``B = L⁻¹ H P̃``, ``L`` the lower factor of
     ``H P̃ Hᵀ + I`` (in its lower triangle; the upper one is not read) and ``HP = H P̃`` (whitened ``H``). ``Bᵀ`` is
     solved from the right on ``(H P̃)ᵀ``: that transpose of the C-ordered ``H P̃`` is Fortran-ordered, so BLAS
     takes it without the copy that ``solve_triangular(L, H P̃)`` makes (half the time at N = 247). ``Bᵀ L⁻¹`` is
-    the gain ``P̃ Hᵀ S⁻¹``. ``overwrite_hp``: ``Bᵀ`` is solved in ``HP``'s own array (where it is C-ordered), one
-    ``m x N`` buffer and copy fewer. ``Bᵀ B`` is made by BLAS's ``dsyrk``, its lower triangle only, and the
-    posterior is made in its array."""
+    the gain ``P̃ Hᵀ S⁻¹``. ``P`` is made by :func:`.dense.posterior_in_place` (``Bᵀ B`` a panel of columns at a
+    time), in a copy of ``P̃`` or, with ``overwrite_prediction``, in ``P̃``'s own array (where it is a writable
+    C-ordered float64 array); ``overwrite_hp``: ``Bᵀ`` is solved in ``HP``'s own array (where it is C-ordered).
+    Each saves an ``N x N`` (``m x N``) buffer and copy."""
     Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1, overwrite_b=int(overwrite_hp))
-    # Bᵀ B's lower triangle by dsyrk (numpy's Bt @ Bt.T makes the same syrk call and then mirrors the triangle)
-    G = dsyrk(1.0, Bt, lower=1)
-    if dense.available():  # (the same floats, without the whole-matrix temporaries)
-        return Bt, dense.symmetrised_difference(P_pred, G)
-    G = np.tril(G) + np.tril(G, -1).T
-    P = P_pred - G
-    return Bt, (P + P.T) / 2
+    mine = (overwrite_prediction and P_pred.dtype == np.float64 and P_pred.flags.c_contiguous
+            and P_pred.flags.writeable)
+    return Bt, dense.posterior_in_place(P_pred if mine else np.array(P_pred, dtype=np.float64, order="C"), Bt)
 
 
 def information_update(X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, iterations: int = 50,
