@@ -623,7 +623,7 @@ def test_the_results_gain_factors_give_the_posteriors_P_Ht(seed):
 def test_the_d_update_from_the_gates_held_jacobian_is_the_recomputed_one(monkeypatch):
     """The filter's D update (``D − Bᵀ L⁻¹ (H D + ∂r/∂α)``) takes the gate's ``H D + ∂r/∂α`` when its Jacobian is
     the prediction's: fullbody from markers, 0.5 s, with an outlier dropped by the gate in some frames, gives the
-    same floats as with every frame's product made again (the gate's kept from no frame)."""
+    estimates and stds of every frame's product made again (the gate's kept from no frame), to rounding."""
     import kinefuse.estimation.filter as kf
     from kinefuse.api import estimate
     from kinefuse.io.recording import Recording
@@ -650,4 +650,7 @@ def test_the_d_update_from_the_gates_held_jacobian_is_the_recomputed_one(monkeyp
     monkeypatch.setattr(kf, "_gate", without_held)
     b = estimate(model, rec)
     assert sum(used) > 40  # (the gate had made it for most frames)
-    assert np.array_equal(a.output.mean, b.output.mean) and np.array_equal(a.output.std, b.output.std)
+    # (where the gate dropped readings, the kept rows of the whole product against the product of the kept rows:
+    # BLAS may round a row differently within a product of fewer rows)
+    np.testing.assert_allclose(a.output.mean, b.output.mean, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(a.output.std, b.output.std, rtol=1e-12, atol=1e-15)
