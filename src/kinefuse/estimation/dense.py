@@ -3,11 +3,12 @@
 - With the same floats as their array forms, bit for bit: the prediction ``A P Aᵀ + Q`` and ``A X``, ``A D``
   (:func:`predict_covariance`, :func:`predict_rows`; :mod:`.process`) and the symmetrised posterior
   ``(P̃ − G + (P̃ − G)ᵀ) / 2`` with ``G = Bᵀ B``, made in ``P̃``'s array a panel of ``G`` at a time
-  (:func:`posterior_in_place`; :func:`.update.woodbury_posterior`). These are a few passes over an ``N x N`` matrix, which numpy makes as
-  several whole-matrix temporaries, some over strided (transposed or column) views: at ``N = 247`` (the built-in
-  ``fullbody``) they were 0.2 and 0.15 ms of a 2.9 ms frame (line-profiled), against 0.05 and 0.07 ms here
-  (timed alone). Every entry is computed by the same floating-point operations in the same order (numba does not
-  contract ``a b + c`` into a fused multiply-add unless asked; ``tests/test_dense.py``).
+  (:func:`posterior_in_place`; :func:`.update.woodbury_posterior`). These are a few passes over an ``N x N``
+  matrix, which numpy makes as several whole-matrix temporaries, some over strided (transposed or column)
+  views: at ``N = 247`` (the built-in ``fullbody``) they were 0.2 and 0.15 ms of a 2.9 ms frame
+  (line-profiled), against 0.05 and 0.07 ms here (timed alone). Every entry is computed by the same
+  floating-point operations in the same order (numba does not contract ``a b + c`` into a fused multiply-add
+  unless asked; ``tests/test_dense.py``).
 - To rounding: a frame's reported values and stds and the ball joints' covariance blocks (:func:`report_rows`),
   whose parameters' ``p̄ + T β``, ``T D_β`` and ``diag(T P_ββ Tᵀ)`` it sums over the nonzeros of the
   block-sparse ``T`` (:func:`.observability.block_bases`: about 80 000 of the dense products' 3.4 million
@@ -79,16 +80,16 @@ def predict_rows(M: np.ndarray, n: int, dt: float) -> np.ndarray:
 
 PANEL = 32
 """columns of ``G = Bᵀ B`` made at a time by :func:`posterior_in_place` (one gemm each, into a buffer of at most
-``N x PANEL``); 32 was the fastest of 16-128 at ``N = 247``, ``m = 117``, and as fast as one ``dsyrk`` followed
-by a pass over the whole ``G``, timed alone"""
+``N x PANEL``); 32 was the fastest of 16-128 at ``N = 247``, ``m = 117``, and about as fast as one ``dsyrk``
+followed by a pass over the whole ``G`` (timed alone; the gain is the ``N x N`` buffer it does not need)"""
 
 
 def posterior_in_place(P: np.ndarray, Bt: np.ndarray) -> np.ndarray:
-    """``P ← (P − G + (P − G)ᵀ) / 2`` with ``G = Bᵀ B`` (``Bt`` is ``Bᵀ``, ``N x m``), in ``P``'s own array (C-ordered
-    float64, which it returns): ``G`` is made :data:`PANEL` columns at a time, its lower triangle only, and each
-    pair of entries of ``P`` is read before either is written, so no ``N x N`` matrix besides ``P`` is made.
-    Compiled, or on the array path with the same floats: each pair ``v = ((P_ij − g) + (P_ji − g)) / 2`` with
-    ``g = G_ij`` (``i ≥ j``) from the same panel product."""
+    """``P ← (P − G + (P − G)ᵀ) / 2`` with ``G = Bᵀ B`` (``Bt`` is ``Bᵀ``, ``N x m``), in ``P``'s own array
+    (C-ordered float64, which it returns): ``G`` is made :data:`PANEL` columns at a time, its lower triangle
+    only, and each pair of entries of ``P`` is read before either is written, so no ``N x N`` matrix besides
+    ``P`` is made. Compiled, or on the array path with the same floats: each pair ``v = ((P_ij − g) + (P_ji −
+    g)) / 2`` with ``g = G_ij`` (``i ≥ j``) from the same panel product."""
     N = P.shape[0]
     kernel = _get()[1] if available() else _panel_array
     for j0 in range(0, N, PANEL):
