@@ -55,6 +55,14 @@ def available() -> bool:
     return compiled.ENABLED and bool(_get())
 
 
+def own_or_copy(P: np.ndarray, overwrite: bool) -> np.ndarray:
+    """``P`` itself where ``overwrite`` and it is a writable C-ordered float64 array (what the in-place forms here
+    write into), else a C-ordered float64 copy."""
+    if overwrite and P.dtype == np.float64 and P.flags.c_contiguous and P.flags.writeable:
+        return P
+    return np.array(P, dtype=np.float64, order="C")
+
+
 def predict_covariance(P: np.ndarray, n: int, dt: float, Qj: np.ndarray, b0: int, Qb: np.ndarray | None,
                        overwrite: bool = False) -> np.ndarray:
     """``A P Aᵀ + Q`` in a new array (with ``overwrite``, in ``P`` itself where it is a writable C-ordered
@@ -64,8 +72,7 @@ def predict_covariance(P: np.ndarray, n: int, dt: float, Qj: np.ndarray, b0: int
     Qb = np.zeros((0, 0)) if Qb is None else np.ascontiguousarray(Qb, dtype=np.float64)
     if np.ndim(Qj) != 3:
         Qj = np.broadcast_to(np.asarray(Qj)[..., None], (3, 3, n))
-    inplace = overwrite and P.dtype == np.float64 and P.flags.c_contiguous and P.flags.writeable
-    out = P if inplace else np.array(P, dtype=np.float64, order="C")
+    out = own_or_copy(P, overwrite)
     _get()[0](out, n, float(dt), np.ascontiguousarray(Qj, dtype=np.float64), b0, Qb)
     return out
 

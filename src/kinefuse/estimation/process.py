@@ -109,7 +109,7 @@ def predict(layout: StateLayout, X: np.ndarray, P: np.ndarray, dt: float, jerk_v
         return Xp, dense.predict_covariance(P, n, dt, Qj, 3 * n, drift, overwrite)
     # A P Aᵀ in place on one copy: A on the rows (the first block first: it reads the others' old values), then
     # on the columns (the same floats as predict_rows twice)
-    Pp = P if overwrite and P.flags.writeable else P.copy()
+    Pp = dense.own_or_copy(P, overwrite)
     for M in (Pp, Pp.T):
         M[s0] += dt * M[s1] + (dt * dt / 2) * M[s2]
         M[s1] += dt * M[s2]

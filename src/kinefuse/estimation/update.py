@@ -293,9 +293,7 @@ def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray, overwr
     C-ordered float64 array); ``overwrite_hp``: ``Bᵀ`` is solved in ``HP``'s own array (where it is C-ordered).
     Each saves an ``N x N`` (``m x N``) buffer and copy."""
     Bt = dtrsm(1.0, L, HP.T, side=1, lower=1, trans_a=1, overwrite_b=int(overwrite_hp))
-    mine = (overwrite_prediction and P_pred.dtype == np.float64 and P_pred.flags.c_contiguous
-            and P_pred.flags.writeable)
-    return Bt, dense.posterior_in_place(P_pred if mine else np.array(P_pred, dtype=np.float64, order="C"), Bt)
+    return Bt, dense.posterior_in_place(dense.own_or_copy(P_pred, overwrite_prediction), Bt)
 
 
 def information_update(X_pred: np.ndarray, P_pred: np.ndarray, measure: Measure, iterations: int = 50,
