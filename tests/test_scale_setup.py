@@ -260,31 +260,67 @@ def test_the_placers_coordinate_task_settles_what_the_markers_cannot(leg_trials)
     assert any("the static trial determines 1 (their std" in w for w in res.summary["warnings"])
 
 
-def test_gait2354_generic_with_the_scale_setup():
-    """The generic gait2354 with OpenSim's own scale setup: its marker set, static trial (the one frame of the
-    placer's time range) and placer tasks come from the setup file; the static's lumbar_extension = 0 reaches the
-    walk. Measured (2026-12-14, filter, docs/configs/gait2354_generic.toml), RMS difference from OpenSim's IK on
-    its scaled model, with the setup / with --static and --marker-set alone: hip flexion 1.82 / 2.03 deg (3.05 /
-    3.44), lumbar extension, bending 3.21, 3.51 deg (9.10, 11.8), knee 2.72 / 3.81 (2.79 / 3.45), ankle 2.94 / 3.28
-    (2.58 / 3.33); marker errors 6.99 mm (10.97)."""
+def _against_opensim(res) -> tuple[dict[str, float], float, float]:
+    """RMS difference from OpenSim's IK of every coordinate OpenSim solved (deg), kinefuse's mean marker error
+    over the markers OpenSim's IK used, and OpenSim's own (m), as ``bench/accuracy_opensim.py`` has them."""
+    from kinefuse.analysis.markers import marker_error_rms
+    from kinefuse.io.ik_setup import read_ik_setup
+    from kinefuse.io.markers import label_to_name
     from kinefuse.io.sto import read_sto
 
-    res = estimate(shared(G, "gait2354_simbody.osim"), shared(G, "subject01_walk1.trc"),
-                   ik_setup=shared(G, "subject01_Setup_IK.xml"), scale_setup=shared(G, "subject01_Setup_Scale.xml"),
-                   config=Path(__file__).resolve().parents[1] / "docs" / "configs" / "gait2354_generic.toml")
-    assert len([s for s in res.model.sensors if s.kind == "marker"]) == 39  # the setup's marker set was added
-    assert any("subject01_static.trc" in n and "(1 frame," in n for n in res.notes)  # 1.00-1.01 s of it
-    assert not any("the setup is for the generic model" in n for n in res.notes)  # gait2354_simbody.osim itself
     ref = read_sto(shared(G, "subject01_walk1_ik_osim46.mot"))
     win = (res.time >= ref.time[0] - 1e-9) & (res.time <= ref.time[-1] + 1e-9)
+    diff = {}
+    for col in ref.columns:
+        names = [n for n in res.names if n.endswith("." + col) and n.count(".") == 1]
+        if names and not col.endswith(("_tx", "_ty", "_tz")):
+            d = res.value(names[0])[win] - np.radians(ref.column(col))
+            diff[col] = float(np.degrees(np.sqrt(np.mean(d**2))))
+    used = [label_to_name(m) for m, w in read_ik_setup(shared(G, "subject01_Setup_IK.xml")).marker_weights.items()
+            if w > 0]
+    _, errors = res.marker_errors(shared(G, "subject01_walk1.trc"), used)
+    theirs = read_sto(shared(G, "subject01_walk1_ik_marker_errors.sto")).column("marker_error_RMS")
+    return diff, float(np.mean(marker_error_rms(errors[win]))), float(np.mean(theirs))
 
-    def rms(coord: str) -> float:
-        name = next(n for n in res.names if n.endswith("." + coord))
-        return float(np.degrees(np.sqrt(np.mean((res.value(name)[win] - np.radians(ref.column(coord))) ** 2))))
 
-    assert max(rms("hip_flexion_r"), rms("hip_flexion_l")) < 2.5
-    assert rms("lumbar_extension") < 4.0 and rms("lumbar_bending") < 5.0
-    assert max(rms(c) for c in ("knee_angle_r", "knee_angle_l", "ankle_angle_r", "ankle_angle_l")) < 4.2
+FLEXIONS = ("hip_flexion_r", "hip_flexion_l", "knee_angle_r", "knee_angle_l", "ankle_angle_r", "ankle_angle_l")
+CONFIG = Path(__file__).resolve().parents[1] / "docs" / "configs" / "gait2354_generic.toml"
+
+
+def test_gait2354_generic_with_the_scale_setup():
+    """Issue 4, item 5b, with OpenSim's own scale setup: its marker set, static trial (the one frame of the
+    placer's time range) and placer tasks come from the setup file; the static's lumbar_extension = 0 reaches the
+    walk, and the config's ``static_weight = 100`` keeps the static's calibration against the walk's repeating
+    errors. Measured (2026-12-15, filter, docs/configs/gait2354_generic.toml), RMS difference from OpenSim's IK on
+    its scaled model: hip flexion 1.21 / 1.96 deg, knee 1.80 / 1.87, ankle 2.61 / 2.43 (with ``static_weight =
+    1``: 1.82 / 2.03, 2.72 / 3.81, 2.94 / 3.28), lumbar extension, bending 1.64, 3.15 deg; marker errors 15.52 mm
+    (6.99 with weight 1), OpenSim's 21.94 mm."""
+    res = estimate(shared(G, "gait2354_simbody.osim"), shared(G, "subject01_walk1.trc"),
+                   ik_setup=shared(G, "subject01_Setup_IK.xml"), scale_setup=shared(G, "subject01_Setup_Scale.xml"),
+                   config=CONFIG)
+    assert len([s for s in res.model.sensors if s.kind == "marker"]) == 39  # the setup's marker set was added
+    assert any("subject01_static.trc" in n and "(1 frame," in n for n in res.notes)  # 1.00-1.01 s of it
+    assert any("its information counted 100 times" in n for n in res.notes)
+    assert not any("the setup is for the generic model" in n for n in res.notes)  # gait2354_simbody.osim itself
+    diff, ours, theirs = _against_opensim(res)
+    assert max(diff[c] for c in FLEXIONS) < 3.0, {c: diff[c] for c in FLEXIONS}
+    assert diff["lumbar_extension"] < 2.5 and diff["lumbar_bending"] < 4.0
+    assert ours < theirs, (ours, theirs)
+
+
+def test_gait2354_generic_with_the_static_trial():
+    """Issue 4, item 5b, as the issue words it: the generic model, ``--static`` (the whole static trial, every
+    marker, by the smoother) and ``--marker-set``, no scale setup. Measured (2026-12-15, filter): hip flexion 2.27
+    / 1.53 deg, knee 2.04 / 1.81, ankle 2.57 / 2.45 (with ``static_weight = 1``: 3.05 / 3.43, 2.79 / 3.45, 2.59 /
+    3.33); marker errors 16.13 mm (10.98), OpenSim's 21.94. The lumbar extension is 7.2 deg off: without the scale
+    setup's ``lumbar_extension = 0`` rule for the static pose, the markers cannot tell the torso markers' turn
+    about the lumbar joint from the lumbar angle."""
+    res = estimate(shared(G, "gait2354_simbody.osim"), shared(G, "subject01_walk1.trc"),
+                   ik_setup=shared(G, "subject01_Setup_IK.xml"), static=shared(G, "subject01_static.trc"),
+                   marker_set=shared(G, "gait2354_Scale_MarkerSet.xml"), config=CONFIG)
+    diff, ours, theirs = _against_opensim(res)
+    assert max(diff[c] for c in FLEXIONS) < 3.0, {c: diff[c] for c in FLEXIONS}
+    assert ours < theirs, (ours, theirs)
 
 
 def test_cli_scale_setup_errors_in_one_line(tmp_path):

@@ -331,7 +331,8 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
     OpenSim's IK, it then has no outlier gate unless the model's or the config's ``[estimation]`` sets
     ``outlier_probability`` (an ``options`` object given here is used as it is).
     ``static``: a static trial (the subject standing still) estimated first, by the smoother; the movement
-    trial starts from its posterior calibration (means and their full covariance). ``marker_set``: an OpenSim
+    trial starts from its posterior calibration (means and their full covariance, the latter divided by the
+    ``[estimation] static_weight`` option, 1 by default: see :class:`EstimationOptions`). ``marker_set``: an OpenSim
     marker set file added to an ``.osim`` model (see :func:`load_model`). ``scale_setup``: an OpenSim scale
     setup (:func:`~kinefuse.io.ik_setup.read_scale_setup`) whose marker placer's tasks fit the static trial, as
     OpenSim places the markers (marker weights as noise, coordinate tasks as priors; the movement trial keeps
@@ -439,12 +440,16 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
         seen = seen_in(readings)  # (a marker of the static trial may be missing from the movement trial)
         dst = src if s_model is model and seen == seen_in(s_read) else build_layout(model.body, model.sensors,
                                                                                     options, seen)
-        layout, beta0, P_bb0 = carry_parameters(src, X[src.beta], P[src.beta, src.beta], dst)
+        # (options.static_weight: the static's information counted that many times; 1 by default)
+        layout, beta0, P_bb0 = carry_parameters(src, X[src.beta], P[src.beta, src.beta] / options.static_weight,
+                                                dst)
         params_prior = (beta0, P_bb0)
         rms = _marker_rms(s_out, s_model)
         notes.append(f"calibration from the static trial {srec.source} ({len(srec.time)} frame"
                      + ("s" if len(srec.time) != 1 else "")
-                     + (f", marker RMS {rms:.4g} m)" if rms is not None else ")"))
+                     + (f", marker RMS {rms:.4g} m" if rms is not None else "")
+                     + (f", its information counted {options.static_weight:g} times: static_weight)"
+                        if options.static_weight != 1 else ")"))
     out = run(model.body, model.sensors, rec.time, readings, options, progress, layout=layout,
               params_prior=params_prior)
     trial = Path(str(paths[0])).name.split(".")[0] if paths else "trial"

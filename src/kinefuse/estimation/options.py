@@ -6,6 +6,7 @@ rest are kinefuse's own. Defaults are chosen for human movement sampled at 30-25
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 from typing import Any, Literal
 
@@ -122,6 +123,21 @@ class EstimationOptions:
     and the joints reveal; the other releases of ``window`` are absorbed by smooth motion to within a
     polynomial's accuracy, and the filter grows overconfident along them (docs/imu.md). Without gyroscopes the
     three are the same"""
+    static_weight: float = 1.0
+    """``--static`` / ``--scale-setup``: how many times its own information the static trial's calibration
+    counts for in the movement trial's prior (its posterior covariance of the parameters divided by this). 1,
+    the default, is the Bayesian combination of the two trials with every reading's error independent, as the
+    simulated data are. On real marker data the movement's errors are not independent: soft tissue moves the
+    same way at every step, and a model's rigid segments and locked joints miss the same way (gait2354's rigid
+    foot against toes that bend at every push-off), so the movement's frames add up to far less information about
+    the calibration than they claim, and left alone they pull it off the static's (the shanks 30-50 mm longer
+    than OpenSim's scaling gives). A larger weight trusts the static trial, where the subject stands in a known
+    pose with the landmarks palpated; OpenSim's practice (scale and place the markers from the static trial,
+    then hold the model fixed in the movement) is the limit of a very large one. On ``gait2354_walk`` from the
+    generic model with OpenSim's scale setup (``docs/real_data.md``, ``docs/configs/gait2354_generic.toml``), the
+    largest RMS difference of hip, knee and ankle flexion from OpenSim's IK is 3.81 deg with 1, 2.96 with 20,
+    2.61 with 100, 2.55 with 200 and 3.70 with the static's calibration held (1e6), with the filter; the
+    smoother's 4.72, 3.07, 2.90 and 2.81 (marker errors 7-17 mm, OpenSim's 21.9; measured 2026-12-15)"""
     calibration: Calibration = "all"
     """which parameters are estimated: every one with a nonzero prior std (``all``), the sensors' only
     (``sensors``), or none (``off``: all held at their prior means)"""
@@ -142,6 +158,9 @@ class EstimationOptions:
         if self.relinearise_lag and not self.relinearise:
             raise SpecError("estimation option relinearise_lag: needs relinearise (the block size) too; got "
                             f"relinearise_lag = {self.relinearise_lag} with relinearise = 0")
+        if not (isinstance(self.static_weight, (int, float)) and math.isfinite(self.static_weight)
+                and self.static_weight > 0):
+            raise SpecError(f"estimation option static_weight: must be a positive number, got {self.static_weight!r}")
         if not 0.0 <= self.parameter_jacobian_at_prediction <= 1.0:
             raise SpecError("estimation option parameter_jacobian_at_prediction: must be between 0 and 1, got "
                             f"{self.parameter_jacobian_at_prediction!r}")
