@@ -23,7 +23,9 @@ Prints, per OpenSim coordinate, the RMS difference from OpenSim's IK over the fr
 mm for translations) and kinefuse's mean std there; the per-frame 3D marker RMS as OpenSim computes it
 (``marker_error_RMS``: over the markers the IK setup uses, with kinefuse's estimated placements and segment
 offsets), averaged over frames, beside OpenSim's; and for a calibrated run the estimated segment lengths beside
-the model's and OpenSim's scaled model's. The numbers in the issue notes and ``docs/real_data.md`` come from
+the model's and OpenSim's scaled model's; for ``rajagopal``, also both OpenSim 4.6's IK and kinefuse against a
+second reference, the original study's kinematics (``coordinates.sto``: IK with the authors' own scaled model and
+setup, then RRA). The numbers in the issue notes and ``docs/real_data.md`` come from
 this script (not a speed benchmark).
 """
 
@@ -33,6 +35,7 @@ import argparse
 import os
 import sys
 import tempfile
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -67,7 +70,8 @@ CASES = {
     "rajagopal": dict(model="rajagopal_walk/subject_walk_scaled.osim", trial="rajagopal_walk/markers_walk.trc",
                       setup="rajagopal_walk/ik_tasks_walk.xml", static="rajagopal_walk/static_walk_1.trc",
                       marker_set=None, ref="rajagopal_walk/markers_walk_ik_osim46.mot", scaled=None,
-                      errors="rajagopal_walk/markers_walk_ik_marker_errors.sto"),
+                      errors="rajagopal_walk/markers_walk_ik_marker_errors.sto",
+                      rra="rajagopal_walk/coordinates.sto"),
 }
 FLEXION = ("hip_flexion_r", "hip_flexion_l", "knee_angle_r", "knee_angle_l", "ankle_angle_r", "ankle_angle_l")
 
@@ -145,6 +149,20 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  {col:24s} {d:7.2f} / {np.mean(res.std(names[0])[win]) * scale:6.2f}")
     if flex:
         print(f"hip/knee/ankle flexion: max RMS difference {max(flex):.2f} deg")
+    if c.get("rra"):  # a second reference: the original authors' kinematics (their model and setup, IK then RRA)
+        with warnings.catch_warnings():  # (its header says 40 columns for its 32: known, and harmless here)
+            warnings.simplefilter("ignore")
+            rra = read_sto(DATA / c["rra"])
+        print(f"coordinate: RMS difference from {c['rra']} (the original study's IK, then RRA; "
+              f"{rra.time[0]:g}-{rra.time[-1]:g} s), deg: OpenSim 4.6's IK above / kinefuse")
+        for col in FLEXION + ("pelvis_tilt", "hip_rotation_r", "hip_rotation_l"):
+            want = np.degrees(rra.column(next(x for x in rra.columns if col in x.split("/"))))
+            names = [n for n in res.names if n.endswith("." + col) and n.count(".") == 1]
+            t_ik = (ref.time >= rra.time[0]) & (ref.time <= rra.time[-1])
+            t_kf = (res.time >= rra.time[0]) & (res.time <= rra.time[-1])
+            d_ik = ref.column(col)[t_ik] - np.interp(ref.time[t_ik], rra.time, want)
+            d_kf = np.degrees(res.value(names[0])[t_kf]) - np.interp(res.time[t_kf], rra.time, want)
+            print(f"  {col:24s} {np.sqrt(np.mean(d_ik ** 2)):7.2f} / {np.sqrt(np.mean(d_kf ** 2)):6.2f}")
     # the markers OpenSim's reference run used: its own setup's, whatever kinefuse was given
     used = [label_to_name(m) for m, w in read_ik_setup(path("setup")).marker_weights.items() if w > 0]
     names, errors = res.marker_errors(path("trial"), used)  # the markers OpenSim's IK used: a task, and in the file
