@@ -26,31 +26,15 @@ from kinefuse.model.spec import SpecError, parse_spec
 from kinefuse.sensors.registry import build_model
 from kinefuse.sim.simulate import SimOptions, simulate
 
+from test_scale_setup import leg_spec  # (tests/ is on sys.path under pytest)
+
 ARTEFACT = 0.02  # m of S1's sliding along the shank's x per rad of knee flexion, in the movement trial only
 
 
 def leg():
-    """A thigh (free, three markers known exactly) and a shank on a knee hinge with three markers of 2 cm
-    placement prior."""
-    thigh = [[0.05, 0.0, -0.1], [-0.05, 0.03, -0.2], [0.0, -0.05, -0.35]]
-    shank = [[0.04, 0.0, -0.1], [0.0, 0.045, -0.25], [-0.04, -0.01, -0.38]]
-    sensors = [{"name": f"T{i}", "type": "marker", "segment": "thigh", "position": p, "position_std": 0.0,
-                "noise": 0.002} for i, p in enumerate(thigh)]
-    sensors += [{"name": f"S{i}", "type": "marker", "segment": "shank", "position": p, "position_std": 0.02,
-                 "noise": 0.002} for i, p in enumerate(shank)]
-    spec = {
-        "model": {"name": "leg"},
-        "segments": [
-            {"name": "thigh", "parent": "world", "joint": "free", "offset": [0.0, 0.0, 1.0], "offset_std": 0.0,
-             "initial": [0.0] * 6, "initial_std": [0.1, 0.1, 0.1, 0.2, 0.2, 0.2],
-             "range": [[-0.1, 0.1], [-0.1, 0.1], [-0.1, 0.1], [-0.3, 0.3], [-0.3, 0.3], [-0.3, 0.3]]},
-            {"name": "shank", "parent": "thigh", "joint": "hinge", "axis": [0.0, 1.0, 0.0], "coords": ["knee"],
-             "offset": [0.0, 0.0, -0.42], "offset_std": 0.0, "initial": 0.3, "initial_std": 0.5,
-             "range": [[0.0, 1.2]]},
-        ],
-        "sensors": sensors,
-    }
-    return build_model(parse_spec(spec, source="leg.toml"))
+    """The leg of ``tests/test_scale_setup.py``: a thigh (free, three markers known exactly) and a shank on a knee
+    hinge with three markers of 2 cm placement prior, here where the prior puts them."""
+    return build_model(parse_spec(leg_spec(), source="leg.toml"))
 
 
 def _trial(model, q: np.ndarray, artefact: float, seed: int, source: str) -> Recording:
