@@ -130,8 +130,8 @@ class EstimationOptions:
     simulated data are. On real marker data the movement's errors are not independent: soft tissue moves the
     same way at every step, and a model's rigid segments and locked joints miss the same way (gait2354's rigid
     foot against toes that bend at every push-off), so the movement's frames add up to far less information about
-    the calibration than they claim, and left alone they pull it off the static's (the shanks 30-50 mm longer
-    than OpenSim's scaling gives). A larger weight trusts the static trial, where the subject stands in a known
+    the calibration than they claim, and left alone they pull it off the static's (on gait2354_walk the left
+    thigh 28 mm longer than OpenSim's scaling makes it, the lumbar joint 13-78 mm higher). A larger weight trusts the static trial, where the subject stands in a known
     pose with the landmarks palpated; OpenSim's practice (scale and place the markers from the static trial,
     then hold the model fixed in the movement) is the limit of a very large one. On ``gait2354_walk`` from the
     generic model with OpenSim's scale setup (``docs/real_data.md``, ``docs/configs/gait2354_generic.toml``), the
