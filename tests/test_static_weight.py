@@ -37,8 +37,8 @@ def leg():
     return build_model(parse_spec(leg_spec(), source="leg.toml"))
 
 
-def _trial(model, q: np.ndarray, artefact: float, seed: int, source: str) -> Recording:
-    """Readings at the coordinates ``q`` with ``S1`` slid by ``artefact`` per rad of knee along x."""
+def _trial(model, q: np.ndarray, artefact: float, seed: int, source: str, axis: int = 0) -> Recording:
+    """Readings at the coordinates ``q`` with ``S1`` slid by ``artefact`` per rad of knee along ``axis`` (x)."""
     body = model.body
     knee = q[:, body.coord_index("shank.knee")]
     z = np.zeros_like(q)
@@ -48,7 +48,7 @@ def _trial(model, q: np.ndarray, artefact: float, seed: int, source: str) -> Rec
     for s in model.sensors:
         p = np.tile(s.mean, (len(q), 1))
         if s.name == "S1":
-            p[:, 0] += artefact * knee
+            p[:, axis] += artefact * knee
         vals.append(s.add_noise(s.predict(body, kin, p), rng.normal(size=(len(q), s.tangent_dim)) * s.noise))
         cols += list(s.columns)
     return Recording(np.arange(len(q)) / 50.0, cols, np.concatenate(vals, 1), source)
@@ -63,9 +63,13 @@ def runs():
     static = _trial(model, q_static, 0.0, 5, "static trial")
     move = _trial(model, sim.q, ARTEFACT, 6, "movement trial")
     knee = sim.q[:, model.body.coord_index("shank.knee")]
-    return model, knee, {w: estimate(model, move, static=static,
-                                     options=EstimationOptions(sensor_drift=0.0, static_weight=w))
-                         for w in (1.0, 100.0)}
+    runs = {w: estimate(model, move, static=static, options=EstimationOptions(sensor_drift=0.0, static_weight=w))
+            for w in (1.0, 100.0)}
+    # sliding along the shank instead, which the static trial determines to 0.24 mm (across it, 11 mm: a turn of
+    # the shank's markers about the knee axis is held at its prior)
+    along = _trial(model, sim.q, ARTEFACT, 6, "movement trial", axis=2)
+    runs["along"] = estimate(model, along, static=static, options=EstimationOptions(sensor_drift=0.0))
+    return model, knee, runs
 
 
 def test_a_heavier_static_trial_keeps_its_calibration_against_repeating_errors(runs):
@@ -104,3 +108,15 @@ def test_static_weight_from_a_config_table():
         parse_options({"static_weight": 0}, "lab.toml")
     with pytest.raises(SpecError, match=r"lab.toml.*static_weight"):
         parse_options({"static_weight": "heavy"}, "lab.toml")
+
+
+def test_a_movement_that_disagrees_with_the_static_trial_is_reported(runs):
+    """The movement moves S1 along the shank by 8 mm, 35 of the static trial's stds: said in the notes (and so in
+    summary.json and on stderr), with the parameter named; sliding across the shank, which the static leaves
+    open, is not a disagreement, and neither is the weighted run's."""
+    _, _, res = runs
+    said = [n for n in res["along"].notes if "the movement trial moved" in n]
+    assert len(said) == 1 and "S1.position.z +" in said[0] and "static_weight" in said[0], res["along"].notes
+    assert said[0] in res["along"].summary["warnings"]
+    for w in (1.0, 100.0):
+        assert not any("the movement trial moved" in n for n in res[w].notes), res[w].notes

@@ -452,6 +452,15 @@ def estimate(model: Model | str | Path, *recordings: Recording | str | Path, met
                         if options.static_weight != 1 else ")"))
     out = run(model.body, model.sensors, rec.time, readings, options, progress, layout=layout,
               params_prior=params_prior)
+    if static is not None:
+        moved = static_disagreement(s_out, out)
+        if moved:
+            notes.append(f"the movement trial moved {len(moved)} parameter(s) more than {DISAGREEMENT:g} of the static "
+                         "trial's stds from its calibration (largest: "
+                         + ", ".join(f"{name} {z:+.1f}" for name, z in moved[:3])
+                         + "): the two trials disagree, as when the model misses some markers in the movement (soft "
+                         "tissue, rigid segments) or does not fit the static pose; the [estimation] option "
+                         "static_weight sets how much the static trial counts")
     trial = Path(str(paths[0])).name.split(".")[0] if paths else "trial"
     return Result(model, out, method, tuple(notes), trial)
 
@@ -480,6 +489,28 @@ def _estimation_table(config: str | Path) -> dict:
 def _option_keys(model: Model, config: str | Path | None) -> set[str]:
     """The [estimation] options the model spec and the config file set explicitly."""
     return set(model.estimation) | (set(_estimation_table(config)) if config is not None else set())
+
+
+DISAGREEMENT = 4.0
+"""a parameter whose movement-trial estimate ends this many of the static trial's own stds (unweighted) from the
+static's estimate is reported by :func:`estimate`: on simulated trials, where the two agree by construction, the
+largest is about 3 (arm7, ``tests/test_static.py``); on gait2354_walk with ``static_weight = 1``, seven of 144
+exceed 3 and three exceed 4 (the left foot's offsets, an acromion marker), and none exceeds 2.4 with 100"""
+
+
+def static_disagreement(static: FilterOutput, movement: FilterOutput,
+                        threshold: float = DISAGREEMENT) -> list[tuple[str, float]]:
+    """The parameters whose last estimate in the ``movement`` trial differs from the ``static`` trial's last by
+    more than ``threshold`` of the static's reported stds, as ``(name, difference / std)``, largest first."""
+    at = {name: i for i, name in enumerate(movement.names)}
+    out = []
+    for k in range(len(static.names) - len(static.layout.params.names), len(static.names)):  # (the parameters)
+        j, sd = at.get(static.names[k]), static.std[-1, k]
+        if j is not None and sd > 0:
+            z = float((movement.mean[-1, j] - static.mean[-1, k]) / sd)
+            if abs(z) > threshold:
+                out.append((static.names[k], z))
+    return sorted(out, key=lambda nz: -abs(nz[1]))
 
 
 def _marker_rms(out: FilterOutput, model: Model) -> float | None:

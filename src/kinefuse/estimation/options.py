@@ -137,7 +137,9 @@ class EstimationOptions:
     generic model with OpenSim's scale setup (``docs/real_data.md``, ``docs/configs/gait2354_generic.toml``), the
     largest RMS difference of hip, knee and ankle flexion from OpenSim's IK is 3.81 deg with 1, 2.96 with 20,
     2.61 with 100, 2.55 with 200 and 3.70 with the static's calibration held (1e6), with the filter; the
-    smoother's 4.72, 3.07, 2.90 and 2.81 (marker errors 7-17 mm, OpenSim's 21.9; measured 2026-12-15)"""
+    smoother's 4.72, 3.07, 2.90 and 2.81 (marker errors 7-17 mm, OpenSim's 21.9; measured 2026-12-15). Whatever the
+    weight, a parameter that the movement moves more than 4 of the static's own stds from the static's estimate
+    is reported (``api.static_disagreement``): the sign that the two trials disagree"""
     calibration: Calibration = "all"
     """which parameters are estimated: every one with a nonzero prior std (``all``), the sensors' only
     (``sensors``), or none (``off``: all held at their prior means)"""
