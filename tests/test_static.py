@@ -77,6 +77,9 @@ def test_the_movement_trial_starts_from_the_static_calibration(trials):
     assert np.sqrt(np.mean(e_f**2)) <= np.sqrt(np.mean(e_p**2))
     assert np.max(np.abs(e_f / s_f)) < 3.5
     assert any("calibration from the static trial static trial (150 frames" in w for w in fused.summary["warnings"])
+    # the two trials agree (simulated with the same calibration): no parameter is reported as moved (the largest
+    # move is 3.2 of the static's stds, forearm_pose.position.x; api.DISAGREEMENT is 4)
+    assert not any("the movement trial moved" in w for w in fused.summary["warnings"])
     # the static trial's own smoothed estimate is where the movement trial starts (before its first update)
     static_only = estimate(model, static, method="smoother")
     moved = [n for n in names if abs(static_only.value(n)[-1] - model_prior(model, n)) > 1e-3]
