@@ -170,6 +170,10 @@ def main(argv: list[str] | None = None) -> None:
     theirs = read_sto(path("errors")).column("marker_error_RMS")
     print(f"marker RMS (per frame, 3D, mean over frames, {len(names)} markers): kinefuse {1000 * np.mean(ours):.2f} mm, "
           f"OpenSim {1000 * np.mean(theirs):.2f} mm")
+    if options.calibration != "off":
+        frames, tau = residual_correlation_time(res, path("trial"), used)
+        print(f"marker residuals with the final calibration: integrated correlation time {tau:.1f} frames, so the "
+              f"{frames} frames count as about {frames / tau:.1f} independent ones (static_weight)")
     if options.calibration != "off" and c["scaled"]:
         scaled = load_model(DATA / c["scaled"])
         body, sb = model.body, scaled.body
@@ -186,6 +190,32 @@ def main(argv: list[str] | None = None) -> None:
             length = lambda p, a, b: 1000 * np.linalg.norm(p[a] - p[b])  # noqa: E731
             print(f"  {body.segments[seg.parent].name:>10s} -> {seg.name:10s} {length(prior, i, seg.parent):7.1f} / "
                   f"{length(ours, i, seg.parent):7.1f} / {length(theirs, k, pk):7.1f}")
+
+def residual_correlation_time(res, trial: Path, markers: list[str], lags: int = 60) -> tuple[int, float]:
+    """``(T, τ)``: the trial's frames and the integrated autocorrelation time (frames) of its marker residuals with
+    the final calibration held (every frame's coordinates, the last frame's offsets and placements): their
+    autocorrelation, each component's mean removed and averaged over the components, summed until it first turns
+    negative, ``τ = 1 + 2 Σ ρ_k``. With errors that stay correlated over ``τ`` frames the trial's information about
+    the calibration is that of about ``T / τ`` independent frames, where the filter counts ``T``: the overcount
+    that ``static_weight`` evens, in the weight's units (a static trial of one pose being one frame)."""
+    from kinefuse.analysis.markers import model_marker_positions
+
+    rec = res._on_my_times(trial, None)
+    sensors = [s for s in res.model.sensors if s.kind == "marker" and f"{s.name}.x" in rec.columns
+               and s.name in markers]
+    T = len(res.time)
+    held = {s.name: np.broadcast_to(res.sensor_params(s)[-1, :3], (T, 3)) for s in sensors}
+    q = np.stack([res.value(c) for c in res.model.body.coord_names], 1)
+    offsets = np.broadcast_to(res.offsets()[-1], res.offsets().shape)
+    pred = model_marker_positions(res.model, q, offsets, held)
+    r = np.concatenate([pred[n] - rec.select(n, ("x", "y", "z")) for n in held], 1)
+    r = r[:, np.all(np.isfinite(r), 0)]
+    r = r - r.mean(0)
+    rho = [1.0] + [float(np.mean(np.sum(r[:-k] * r[k:], 0) / np.sum(r * r, 0))) for k in range(1, min(lags, T - 1))]
+    rho = np.array(rho)
+    cut = int(np.argmax(rho < 0)) if np.any(rho < 0) else len(rho)
+    return T, float(1 + 2 * rho[1:cut].sum())
+
 
 if __name__ == "__main__":
     main()
