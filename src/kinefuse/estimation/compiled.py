@@ -336,34 +336,35 @@ def _writable(v, size: int) -> np.ndarray:
     return np.array(v, dtype=np.float64)
 
 
+def _cached(owner, key: str, make):
+    """``make()``, kept in the immutable ``owner``'s ``__dict__`` under ``key`` (a body or a layout: frozen, so
+    what is derived from it once holds for good)."""
+    out = owner.__dict__.get(key)
+    if out is None:
+        out = make()
+        object.__setattr__(owner, key, out)
+    return out
+
+
 def _up(body) -> np.ndarray:
     """The body's up direction as a float64 array (cached on the body; the kernel only reads it)."""
-    out = body.__dict__.get("_compiled_up")
-    if out is None:
-        out = np.array(body.up, dtype=np.float64)
-        object.__setattr__(body, "_compiled_up", out)
-    return out
+    return _cached(body, "_compiled_up", lambda: np.array(body.up, dtype=np.float64))
 
 
 def _prior_offsets(body) -> np.ndarray:
     """``body.offsets`` flattened (cached on the body: the property builds it from the segments each time)."""
-    out = body.__dict__.get("_compiled_offsets")
-    if out is None:
-        out = np.array(body.offsets, dtype=np.float64).reshape(-1)
-        object.__setattr__(body, "_compiled_offsets", out)
-    return out
+    return _cached(body, "_compiled_offsets", lambda: np.array(body.offsets, dtype=np.float64).reshape(-1))
 
 
 def _param_map(layout) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """``[T | T_α]`` (``m_p x (r + g)``, C order; cached on the layout): ``∂p/∂β`` and ``∂p/∂α``, and its
     nonzeros by rows ``(indptr, indices, data)``, which the kernels sum over (``T`` is block-sparse:
     :func:`.observability.block_bases`)."""
-    out = layout.__dict__.get("_compiled_param_map")
-    if out is None:
+    def make():
         TT = np.ascontiguousarray(np.hstack([layout.T, layout.T_alpha]), dtype=np.float64)
-        out = (TT, nonzero_rows(TT))
-        layout.__dict__["_compiled_param_map"] = out
-    return out
+        return TT, nonzero_rows(TT)
+
+    return _cached(layout, "_compiled_param_map", make)
 
 
 def _evaluate(q, offsets, f0, f1, tf0, tf1,

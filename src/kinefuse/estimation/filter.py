@@ -374,7 +374,7 @@ def run_filter(
         ids_of: dict = {}  # a frame's statics -> the residual group of each of its rows
         balls = ball_blocks(body)
         ball_cov = {name: np.empty((T, 3, 3)) for name in balls}
-        ball_idx = np.array(list(balls.values()), dtype=np.int64).reshape(-1, 3)
+        ball_idx = ball_index(balls)
         rblocks = rotation_blocks(layout)
         jerk_var = jerk_variances(layout, options.jerk_std)
         beta_rate = beta_drift_rate(layout)
@@ -575,6 +575,11 @@ def ball_blocks(body: Body) -> dict[str, np.ndarray]:
             for k, seg in enumerate(body.segments) if seg.joint.type in ("ball", "free")}
 
 
+def ball_index(balls: dict[str, np.ndarray]) -> np.ndarray:
+    """:func:`ball_blocks`' state indices as one ``(B, 3)`` int64 array, in its order."""
+    return np.array(list(balls.values()), dtype=np.int64).reshape(-1, 3)
+
+
 def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mean: np.ndarray, std: np.ndarray,
            balls: dict[str, np.ndarray], ball_cov: dict[str, np.ndarray], k: int,
            ball_idx: np.ndarray | None = None) -> None:
@@ -582,7 +587,7 @@ def report(layout: StateLayout, X: np.ndarray, P: np.ndarray, D: np.ndarray, mea
     parameters ``p = p̄ + diag(σ) (N β + G·0)``; every variance includes ``D Dᵀ`` (the held combinations).
     ``ball_idx``: ``balls``' indices as one ``(B, 3)`` array, if the caller keeps it (made here otherwise)."""
     n3 = 3 * layout.n
-    idx = np.array(list(balls.values()), dtype=np.int64).reshape(-1, 3) if ball_idx is None else ball_idx  # (B, 3)
+    idx = ball_index(balls) if ball_idx is None else ball_idx  # (B, 3)
     if dense.available():  # (the same, over T's nonzeros: it is block-sparse, observability.block_bases)
         blocks = dense.report_rows(layout.T_rows, layout.T_alpha, layout.params.mean, X, P, D, n3, mean, std, idx)
     else:
