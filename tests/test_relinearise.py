@@ -141,3 +141,47 @@ def test_the_option_is_checked():
         EstimationOptions(relinearise=-1)
     with pytest.raises(SpecError, match="relinearise"):
         parse_options({"relinearise": 2.5}, "config.toml")
+
+
+def test_the_rts_means_without_factoring_the_predictions_are_the_rts_means():
+    """:func:`rts_means` (Bierman's form: products with each update's ``B`` and ``H``) against the textbook
+    Rauch-Tung-Striebel means ``x + P Aᵀ P̃⁻¹ (x̂ₛ − x̃)`` over the same pass, which factor every ``P̃``: a Kalman
+    pass on the arm's state layout (white-jerk coordinates, parameters) with random Jacobians, readings and
+    uneven frame intervals, one frame without readings, updates from the MAP's ``y`` as the filter gives them."""
+    from kinefuse.estimation.filter import Pass, build_layout, jerk_variances
+    from kinefuse.estimation.process import predict, predict_rows, transition_T
+    from kinefuse.estimation.smoother import rts_means
+    from kinefuse.estimation.update import map_update
+
+    model = load_model("arm7")
+    layout = build_layout(model.body, model.sensors, EstimationOptions())
+    N, rng = layout.size, np.random.default_rng(4)
+    # Aᵀ v, against A made by predict_rows from the identity
+    v = rng.normal(size=N)
+    np.testing.assert_allclose(transition_T(layout, v, 0.013), predict_rows(layout, np.eye(N), 0.013).T @ v,
+                               rtol=0, atol=1e-14)
+    time = np.cumsum(rng.uniform(0.008, 0.03, size=13))
+    jerk_var = jerk_variances(layout, 100.0)
+    beta_rate = np.eye(N - 3 * layout.n) * 1e-4
+    A0 = rng.normal(size=(N, N))
+    X, P = rng.normal(size=N), A0 @ A0.T / N + np.eye(N) * 0.1
+    passed, P_pred = [], []
+    for j in range(1, len(time)):
+        Xp, Pp = predict(layout, X, P, time[j] - time[j - 1], jerk_var, beta_rate)
+        if j == 6:  # no readings: the prediction is the estimate
+            passed.append(Pass(Xp, Xp, Pp, None, None, None))
+            X, P = Xp, Pp
+        else:
+            H, z = rng.normal(size=(9, N)) * 3, rng.normal(size=9)
+            res = map_update(Xp, Pp, lambda x, H=H, z=z: (z - H @ x, H), covariance_at_prediction=True)
+            passed.append(Pass(Xp, res.X, res.P, res.y, res.gain, res.H))
+            X, P = res.X, res.P
+        P_pred.append(Pp)
+    xs = rts_means(layout, time, passed)
+    ref = [passed[-1].X]
+    for j in range(len(passed) - 2, -1, -1):
+        AP = predict_rows(layout, passed[j].P, time[j + 2] - time[j + 1])
+        ref.insert(0, passed[j].X + AP.T @ np.linalg.solve(P_pred[j + 1], ref[0] - passed[j + 1].Xp))
+    ref = np.array(ref)
+    assert np.max(np.abs(xs - ref)) < 1e-9 * np.max(np.abs(ref))
+    assert np.max(np.abs(xs - np.array([p.X for p in passed]))) > 1e-3  # (the smoothing moved them)

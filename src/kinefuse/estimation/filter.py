@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time as _time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 from scipy.linalg import solve_triangular
@@ -87,6 +87,18 @@ class FrameTrace:
     reset: bool  # the kinematic states were re-initialised from the prior before this frame's update
     flipped: tuple[str, ...]  # segments whose rotation vector was flipped (Grassia) after the update
     X: np.ndarray  # the posterior mean (after any flip)
+
+
+class Pass(NamedTuple):
+    """One frame of a pass over a relinearisation block (the filter's own, or the linear pass over a lag's
+    frames), what :func:`.smoother.rts_means` takes: ``X = X̃ + P̃ y`` and ``P = P̃ − Bᵀ B``, ``B = L⁻¹ H P̃``."""
+
+    Xp: np.ndarray  # the predicted mean X̃
+    X: np.ndarray  # the posterior mean
+    P: np.ndarray  # the posterior covariance
+    y: np.ndarray | None  # P̃⁻¹ (X − X̃) (None: no readings, X = X̃)
+    gain: tuple[np.ndarray, np.ndarray] | None  # (Bᵀ, L) of the posterior, L in its lower triangle
+    H: np.ndarray | None  # the whitened Jacobian the posterior was made with
 
 
 def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions,
@@ -393,10 +405,10 @@ def run_filter(
         gates = {d: float(chdtri(d, options.outlier_probability)) for d in {s.tangent_dim for s in sensors}}
         # the last consistent estimate: X and the parameters' block of P, copied (the prediction is made in the
         # posterior's array and the posterior in the prediction's: nothing else keeps them, unless the
-        # relinearisation's blocks do, or a decorrelated frame's report reads P̃ after the update)
+        # relinearisation's blocks keep the posteriors, or a decorrelated frame's report reads P̃ after the update)
         k3 = 3 * n
         good = (X0, P0[k3:, k3:].copy())
-        in_place = not options.relinearise
+        in_place = not options.relinearise  # the prediction in the posterior's array (a block keeps the posterior)
         reinit = True  # the first frame (and after a divergence) solves from the prior: more iterations
         # D = ∂X̂/∂α: how the estimate would move if the held combinations α (whitened, prior N(0, I))
         # moved; the reported covariance adds D Dᵀ, so the error bars include what the data cannot tell.
@@ -442,7 +454,7 @@ def run_filter(
                 res = map_update(X, P, frame.measure, iters, options.step_tolerance, initial=initial,
                                  covariance_at_prediction=at_prediction, linearise_last_step=at_prediction,
                                  stop_on_contraction=at_prediction, chord=at_prediction, columns=frame.columns,
-                                 overwrite_initial=True, overwrite_prediction=in_place and not reinit_now
+                                 overwrite_initial=True, overwrite_prediction=not reinit_now
                                  and frame.whiten is None and P is not P0)
                 ok = _healthy(res)
                 if ok and reinit_now and screened:
@@ -510,13 +522,12 @@ def run_filter(
                     block = None  # (a block with this frame is left as the filter has it)
                 else:
                     frames.append(frame)
-                    passes.append((X_pred, X, P_pred, P))
+                    passes.append(Pass(X_pred, X, P, res.y, res.gain, res.H if frame.m else None))
                     if len(frames) == options.relinearise + options.relinearise_lag:
                         from .smoother import relinearise_block  # (the smoother's step, on this block)
 
-                        out = relinearise_block(layout, time[k - len(frames) : k + 1], frames,
-                                                tuple(np.array(a) for a in zip(*passes)), start, options,
-                                                options.relinearise if options.relinearise_lag else None)
+                        out = relinearise_block(layout, time[k - len(frames) : k + 1], frames, passes, start,
+                                                options, options.relinearise if options.relinearise_lag else None)
                         if options.relinearise_lag:
                             (X, P, D), at, rest = out
                             block = (at, frames[options.relinearise:], rest)

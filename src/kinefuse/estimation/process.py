@@ -67,6 +67,17 @@ def predict_rows(layout: StateLayout, M: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
+def transition_T(layout: StateLayout, v: np.ndarray, dt: float) -> np.ndarray:
+    """``Aᵀ v`` for a state vector ``v`` (a new array): the transpose of :func:`predict_rows`'s ``A``, by its
+    blocks (``θ'`` gains ``dt v_θ``, ``θ''`` gains ``dt²/2 v_θ + dt v_θ'``; the parameters' rows are the
+    identity's)."""
+    n = layout.n
+    out = np.array(v, dtype=np.float64)
+    out[n : 2 * n] += dt * v[:n]
+    out[2 * n : 3 * n] += (dt * dt / 2) * v[:n] + dt * v[n : 2 * n]
+    return out
+
+
 @functools.cache
 def _jerk_entries(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Row and column indices of ``Q``'s nonzero entries among the kinematic states, in ``Qj.reshape(-1)``'s

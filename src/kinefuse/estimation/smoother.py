@@ -35,20 +35,20 @@ import time as _time
 from typing import Callable
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg import solve_triangular
 from scipy.linalg.blas import dtrsm
 from threadpoolctl import threadpool_limits
 
 from ..model.body import Body
 from ..model.spec import SpecError
 from ..sensors.base import Sensor
-from .filter import FilterOutput, FrameTrace, _Frame, ball_blocks, build_layout, considered, group_rows, \
+from .filter import FilterOutput, FrameTrace, Pass, _Frame, ball_blocks, build_layout, considered, group_rows, \
     initial_state, report, residual_groups, run_filter, seen_in
 from .layout import StateLayout
 from .options import EstimationOptions
-from .process import beta_drift_rate, jerk_variances, predict, predict_rows
+from .process import beta_drift_rate, jerk_variances, predict, predict_rows, transition_T
 from .reparam import flip, reparameterise, rotation_blocks
-from .update import _cholesky, woodbury_posterior
+from .update import _cholesky, times_Ht, times_P, woodbury_posterior
 
 MAX_BYTES = 8e9
 """the most memory the forward pass's covariances and sensitivities may take (bytes)"""
@@ -191,14 +191,16 @@ class _Forward:
     filtered covariances ``P`` and sensitivities ``D`` of every frame or, checkpointed (``segment`` = K > 0), of
     the segment of K frames from ``lo``, with the state after the frame before each segment (``starts``), from
     which ``refill`` (set by the pass) runs the pass over a segment again. Read ``P`` and ``D`` through
-    :meth:`P_at` and :meth:`D_at`, in descending frames for a checkpointed pass (each segment is then run once)."""
+    :meth:`P_at` and :meth:`D_at`, in descending frames for a checkpointed pass (each segment is then run once).
+    ``keep`` (not checkpointed): only the frames from ``keep`` on have their ``P`` and ``D`` kept."""
 
-    def __init__(self, T: int, N: int, g: int, segment: int = 0):
+    def __init__(self, T: int, N: int, g: int, segment: int = 0, keep: int = 0):
         self.X = np.empty((T, N))  # filtered means
         self.Xp = np.empty((T, N))  # predicted means
         self.K = segment if 0 < segment < T else T
-        self.P = np.empty((self.K, N, N))  # filtered covariances of frames lo .. lo + K - 1
-        self.D = np.empty((self.K, N, g))  # filtered sensitivities to the held combinations, the same frames
+        self.keep = 0 if self.K < T else keep
+        self.P = np.empty((self.K - self.keep, N, N))  # filtered covariances of frames lo + keep .. lo + K - 1
+        self.D = np.empty((self.K - self.keep, N, g))  # filtered sensitivities to the held combinations, the same
         self.lo = 0
         self.starts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.refill: Callable[[int], None] | None = None
@@ -206,61 +208,82 @@ class _Forward:
         self.nis = np.zeros(T)
         self.dof = np.zeros(T, int)
         self.innovation_sq: dict[str, float] = {}
+        # per frame ``(y, (Bᵀ, L), H)`` of its update (None each with no readings), where the pass is asked for them
+        # (:func:`relinearise_block`: the lag's frames, for the next block's :func:`rts_means`)
+        self.gains: list | None = None
 
     def P_at(self, k: int) -> np.ndarray:
         self._hold(k)
-        return self.P[k - self.lo]
+        return self.P[k - self.lo - self.keep]
 
     def D_at(self, k: int) -> np.ndarray:
         self._hold(k)
-        return self.D[k - self.lo]
+        return self.D[k - self.lo - self.keep]
 
     def _hold(self, k: int) -> None:
-        if not self.lo <= k < self.lo + self.K:
+        if not self.lo + self.keep <= k < self.lo + self.K:
             self.refill(k - k % self.K)
 
 
-def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame], passed: tuple[np.ndarray, ...],
+def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame], passed: list[Pass],
                       start: tuple[np.ndarray, np.ndarray, np.ndarray], options: EstimationOptions,
                       commit: int | None = None):
     """The filter's state after the block of frames ``frames`` (at ``time[1:]``; all with the parameters
     estimated, no re-initialisation and no flip among them), relinearised by one Gauss-Newton step of the
     block's MAP problem (the step the smoother takes over a whole trial).
 
-    ``passed``: the filter's own pass over the block, ``(X̃, X̂, P̃, P)`` per frame (predicted and posterior
-    means and covariances); ``start``: ``(X, P, D)`` after the frame before the block (at ``time[0]``). The
-    Rauch-Tung-Striebel means over the filter's pass give the block's smoothed trajectory; a forward Kalman pass
-    from ``start`` with every frame's readings linearised there gives the returned ``(X, P, D)``.
+    ``passed``: the filter's own pass over the block, one :class:`.filter.Pass` per frame; ``start``: ``(X, P,
+    D)`` after the frame before the block (at ``time[0]``). The Rauch-Tung-Striebel means over the filter's pass
+    (:func:`rts_means`) give the block's smoothed trajectory; a forward Kalman pass from ``start`` with every
+    frame's readings linearised there gives the returned ``(X, P, D)``.
 
     ``commit`` (the option ``relinearise_lag``: the block is its first ``commit`` frames and then the lag's):
     returns ``((X, P, D) after the last frame, (X, P, D) after frame ``commit``, the forward pass over the
-    frames after it as ``passed`` is, one ``(X̃, X̂, P̃, P)`` per frame)``: where the next block starts and the
-    pass its RTS means are taken over."""
-    Xp, Xf, Pp, Pf = passed
-    xs = Xf.copy()
-    # the means of the RTS pass: x_j + P_j Aᵀ P̃⁻¹ (x_{j+1} − x̃_{j+1})
-    for j in range(len(frames) - 2, -1, -1):
-        try:
-            v = cho_solve(cho_factor(Pp[j + 1], lower=True, check_finite=False), xs[j + 1] - Xp[j + 1],
-                          check_finite=False)
-        except np.linalg.LinAlgError:
-            v = np.linalg.lstsq(Pp[j + 1], xs[j + 1] - Xp[j + 1], rcond=None)[0]
-        xs[j] = Xf[j] + predict_rows(layout, Pf[j], time[j + 2] - time[j + 1]).T @ v
+    frames after it as ``passed`` is)``: where the next block starts and the pass its RTS means are taken
+    over."""
+    xs = rts_means(layout, time, passed)
     # position 0 is the frame before the block: its posterior is the start, and it has no readings here
     trace = [FrameTrace((), True, False, (), start[0])] + [FrameTrace((), True, False, (), x) for x in xs]
     ctx = _Context(layout, time, trace, [_Frame(layout, [], True)] + list(frames), options, start=start)
-    fwd = ctx.forward(np.concatenate([start[0][None], xs]), lambda k=1: None, innovations=False)
+    fwd = ctx.forward(np.concatenate([start[0][None], xs]), lambda k=1: None, innovations=False,
+                      gains=commit is not None, keep=len(frames) + 1 if commit is None else commit)
     last = tuple(a.copy() for a in fwd.last)
     if commit is None:
         return last
     # with a lag: the state after the block's first ``commit`` frames (where the next block starts), and the
     # linear pass over the frames after them, as the filter's pass the next block's RTS means are taken over
     at = (fwd.X[commit].copy(), fwd.P_at(commit).copy(), fwd.D_at(commit).copy())
-    rest = []
-    for j in range(commit + 1, len(frames) + 1):
-        _, Pp = ctx._predict(j, fwd.X[j - 1], fwd.P_at(j - 1))
-        rest.append((fwd.Xp[j].copy(), fwd.X[j].copy(), Pp, fwd.P_at(j).copy()))
+    rest = [Pass(fwd.Xp[j].copy(), fwd.X[j].copy(), fwd.P_at(j).copy(), *fwd.gains[j])
+            for j in range(commit + 1, len(frames) + 1)]
     return last, at, rest
+
+
+def rts_means(layout: StateLayout, time: np.ndarray, passed: list[Pass]) -> np.ndarray:
+    """The Rauch-Tung-Striebel smoothed means ``(J, N)`` over a pass of ``J`` frames (at ``time[1:]``), in
+    Bierman's form (the modified Bryson-Frazier smoother), which needs no factor of ``P̃``: with ``λ⁺`` for the
+    last frame zero, each frame back
+
+        x̂ₛ = X + P λ⁺,   λ⁻ = y + (I − K H)ᵀ λ⁺ = y + λ⁺ − Hᵀ L⁻ᵀ B λ⁺,   λ⁺ (the frame before) = Aᵀ λ⁻,
+
+    where ``λ⁺ = Aᵀ P̃⁻¹ (x̂ₛ − X̃)`` of the next frame, ``P̃⁻¹ (X − X̃) = y`` and ``P̃⁻¹ P = (I − K H)ᵀ`` (``K = Bᵀ
+    L⁻¹``): the RTS gain's ``P Aᵀ P̃⁻¹`` as products with ``B`` and ``H`` (``m N`` each), where the RTS form
+    factors every ``P̃`` (``N³ / 3``). The same means to rounding (``tests/test_relinearise.py``)."""
+    J = len(passed)
+    xs = np.empty((J, len(passed[-1].X)))
+    lam = None  # λ⁺ of frame j (None: zero)
+    for j in range(J - 1, -1, -1):
+        p = passed[j]
+        xs[j] = p.X if lam is None else p.X + p.P @ lam
+        if j == 0:
+            break
+        lm = np.zeros_like(p.X) if lam is None else lam.copy()
+        if p.gain is not None:
+            Bt, L = p.gain
+            if lam is not None:
+                lm -= p.H.T @ solve_triangular(L, Bt.T @ lam, lower=True, trans=1, check_finite=False)
+            lm += p.y
+        lam = transition_T(layout, lm, time[j + 1] - time[j])
+    return xs
 
 
 class _Context:
@@ -300,14 +323,18 @@ class _Context:
         return out
 
     def forward(self, nominal: np.ndarray, tick, innovations: bool = True, segment: int = 0,
-                sensitivities: bool = True) -> _Forward:
+                sensitivities: bool = True, gains: bool = False, keep: int = 0) -> _Forward:
         """The forward Kalman pass with every frame's readings linearised at ``nominal``; ``innovations``: also
         the normalised innovations (the reported consistency figures); ``segment``: checkpointed in segments of
         this many frames (0: every frame's covariance kept; see :class:`_Forward`); ``sensitivities``: also the
-        sensitivities ``D`` to the held combinations (which the means and covariances do not depend on)."""
+        sensitivities ``D`` to the held combinations (which the means and covariances do not depend on);
+        ``gains``: also each frame's ``(y, (Bᵀ, L), H)`` (``_Forward.gains``); ``keep``: the ``P`` and ``D`` of
+        the frames from this one on only (not checkpointed)."""
         L, T = self.layout, len(self.time)
         g = L.G.shape[1] if sensitivities else 0
-        fw = _Forward(T, L.size, g, segment)
+        fw = _Forward(T, L.size, g, segment, keep)
+        if gains:
+            fw.gains = [(None, None, None)] * T
         inn = {key: 0.0 for gr in self.groups for key, _ in gr} if innovations else None
         D = np.zeros((L.size, g)) if self.D0 is None or not sensitivities else self.D0.copy()
         state = (self.X0.copy(), self.P0.copy(), D)
@@ -343,13 +370,16 @@ class _Context:
                 xn = nominal[k]
                 r, H = frame.measure(xn)
                 nu = r - H @ (X - xn)  # the innovation of the readings linearised at the trajectory
-                HP = H @ P
-                S = HP @ H.T + np.eye(frame.m)
+                HP = times_P(H, P, frame.columns)
+                S = times_Ht(HP, H, frame.columns)
+                S.flat[:: frame.m + 1] += 1.0  # (+ I)
                 Lc = np.linalg.cholesky(S)
                 w = solve_triangular(Lc, nu, lower=True)
-                Bt, P_new = woodbury_posterior(P, HP, Lc)
+                # (HP is this frame's; P is too after a prediction, which makes a new array)
+                Bt, P = woodbury_posterior(P, HP, Lc, overwrite_hp=True, overwrite_prediction=k > 0)
                 X = X + Bt @ w
-                P = P_new
+                if fw.gains is not None and not again:  # X − X̃ = Bᵀ w = P̃ Hᵀ L⁻ᵀ w
+                    fw.gains[k] = (H.T @ solve_triangular(Lc, w, lower=True, trans=1), (Bt, Lc), H)
                 if g and frame.use_params:
                     D = D - Bt @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
                 frame.forget()
@@ -361,7 +391,8 @@ class _Context:
                         inn[key] += float(np.sum(nu_w[sub] ** 2 / Sd[sub]))
             if k - fw.lo >= fw.K:  # (the pass itself, checkpointed: the next segment's slots from here)
                 fw.lo = k
-            fw.P[k - fw.lo], fw.D[k - fw.lo] = P, D
+            if k >= fw.keep:
+                fw.P[k - fw.lo - fw.keep], fw.D[k - fw.lo - fw.keep] = P, D
             if not again:
                 fw.X[k] = X
                 if fw.K < len(self.time) and (k + 1) % fw.K == 0 and k + 1 < len(self.time):

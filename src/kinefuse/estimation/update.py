@@ -118,6 +118,9 @@ class UpdateResult:
     # (Bᵀ, L) of the posterior (:func:`woodbury_posterior`, L in its lower triangle): with them the posterior's
     # P Hᵀ, which is the gain P̃ Hᵀ S⁻¹, is Bᵀ L⁻¹, an N x m product instead of one with the N x N P
     gain: tuple[np.ndarray, np.ndarray] | None = None
+    # P̃⁻¹ (X − X̃): every accepted step moves X by P̃ dy and this by dy (the filter's relinearisation reads it:
+    # the Rauch-Tung-Striebel means from it without factoring P̃, see smoother.rts_means); None with no readings
+    y: np.ndarray | None = None
 
 
 def map_update(
@@ -279,7 +282,7 @@ def map_update(
         L = np.linalg.cholesky(times_Ht(HP, H, columns) + np.eye(r.size))
         mine = True
     Bt, P = woodbury_posterior(P_pred, HP, L, overwrite_hp=mine, overwrite_prediction=overwrite_prediction)
-    return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r, (Bt, L))
+    return UpdateResult(x, P, status, it, cost, nis, innovation, S_diag, log, H, r, (Bt, L), y)
 
 
 def woodbury_posterior(P_pred: np.ndarray, HP: np.ndarray, L: np.ndarray, overwrite_hp: bool = False,
