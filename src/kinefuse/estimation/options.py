@@ -75,11 +75,11 @@ class EstimationOptions:
     on simulated arm7 (seed 6) the parameters' error/std is 1.3-1.7 at 1-2 s instead of 3.4-3.7 with 10; on
     fullbody 14 of 159 parameters end with error/std > 2 instead of 28 (largest 4.2 instead of 14.9) with 25;
     the hand lever's wrist centre drifts 15 mm in 20 s instead of 40 (error/std 4.2 instead of 17). It costs
-    2.1 times the filter's time on fullbody (``python bench/speed_relinearise.py``, 2026-12-15, with the compiled
-    frames and covariance algebra; 1.9 before the latter, 1.5-1.65 before the former, arm7 1.50; one linear Kalman
-    pass over
-    the block, and an N x N factorisation per frame for the RTS means) and keeps 2 L covariances (N x N) in
-    memory: 25 MB for fullbody with 25. Blocks with a re-initialisation, a
+    about 1.7 times the filter's time on fullbody (1.55-1.76 in ``python bench/speed_relinearise.py``,
+    2026-12-15; 2.06 before the block's RTS means were taken without factoring each prediction,
+    :func:`.smoother.rts_means`, in the same window; arm7 1.50 when first measured; mostly one linear Kalman pass
+    over the block) and keeps each frame's posterior covariance (N x N) and its update's Bᵀ and H (N x m each)
+    in memory: about 25 MB for fullbody with 25. Blocks with a re-initialisation, a
     Grassia flip or frames before the calibration starts are left as they are. Not the default: it slows the
     filter, and the tests built on the plain filter's drift would need new premises (see the issue 3 note).
     ``relinearise_lag`` (below) takes it to about the smoother's accuracy"""
@@ -94,12 +94,12 @@ class EstimationOptions:
     without the lag (4.2, 2.7, 2.7) and +40 with the filter; the smoother ends +6.8, +2.6 and +4.3. On fullbody
     over 60 s the placements end 4.2 mm from the truth (prior 10.6; without the lag 5.2, the filter 11.5, the
     smoother 4.1), with 10 of 159 parameters beyond 2 stds (largest 3.7; the smoother 10, largest 4.1), and the
-    feet at 2.0-3.3 deg RMSE with error/std 0.7-1.05 (the smoother's 2.3-3.0 deg). It costs 2.8 times the
-    filter's time on fullbody (without the lag 2.1; ``python bench/speed_relinearise.py``; the filter's own frame
-    got faster than the relinearisation's since these were first measured: 1.9, 2.5 and 2.2 then)
-    and keeps 2 (B + L) covariances in memory where ``relinearise`` alone keeps 2 B (50 MB for fullbody with
-    25 + 25). Blocks of 50 with 25 of lag do as well (the hand lever +8.7, +3.1, +5.4 mm; fullbody over 60 s 4.2
-    mm, 10 beyond 2 stds) at 2.5 times the filter's time. On arm7 it changes little (``python
+    feet at 2.0-3.3 deg RMSE with error/std 0.7-1.05 (the smoother's 2.3-3.0 deg). It costs 2.3-2.6 times the
+    filter's time on fullbody (without the lag about 1.7; ``python bench/speed_relinearise.py``, 2026-12-15; 3.34
+    before the RTS means without factors, in the same window) and keeps B + L frames' covariances and updates in
+    memory where ``relinearise`` alone keeps B (about 50 MB for fullbody with 25 + 25). Blocks of 50 with 25 of
+    lag do as well (the hand lever +8.7, +3.1, +5.4 mm; fullbody over 60 s 4.2 mm, 10 beyond 2 stds) at 2.2-2.3
+    times the filter's time (2.67 before), about 230 frames/s. On arm7 it changes little (``python
     bench/accuracy_relinearise.py``). Measured 2026-12-15; docs/error_bars.md"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
