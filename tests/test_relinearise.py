@@ -177,7 +177,7 @@ def test_the_rts_means_without_factoring_the_predictions_are_the_rts_means():
             passed.append(Pass(Xp, res.X, res.P, res.y, res.gain, res.H))
             X, P = res.X, res.P
         P_pred.append(Pp)
-    xs = rts_means(layout, time, passed)
+    xs = rts_means(passed, lambda j, v: transition_T(layout, v, time[j + 1] - time[j]))
     ref = [passed[-1].X]
     for j in range(len(passed) - 2, -1, -1):
         AP = predict_rows(layout, passed[j].P, time[j + 2] - time[j + 1])

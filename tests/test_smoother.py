@@ -241,12 +241,14 @@ def test_a_checkpointed_smoother_gives_the_same_floats_in_bounded_memory(monkeyp
         assert np.array_equal(x, y)
     assert all(np.array_equal(a.ball_cov[k], b.ball_cov[k]) for k in a.ball_cov)
     assert a.innovation_sq == b.innovation_sq and a.residual_sq == b.residual_sq
-    # the memory the covariances take: every frame's below the limit, checkpoints and one segment beyond it; a
-    # 10-minute fullbody trial at 100 Hz (247 states, 26 held combinations) in 0.3 GB instead of 32
-    N, g = a.layout.size, 2
-    assert used[0][1] == (14 + 15) * N * (N + g) * 8
-    K, need = segment(60_000, 247, 26)
-    assert K == 245 and need < 0.3e9 and 60_000 * 247 * 273 * 8 > 32e9
+    # the memory the covariances take: every frame's below the limit, checkpoints and one segment beyond it, a
+    # frame's the larger of the reporting pass's P and D and a Gauss-Newton pass's P and update (Bᵀ, H, L); a
+    # 10-minute fullbody trial at 100 Hz (247 states, 26 held combinations, 117 reading rows) in 0.52 GB instead
+    # of 64
+    N, g, m = a.layout.size, 2, sum(s.tangent_dim for s in model.sensors)
+    assert used[0][1] == (14 + 15) * max(N * (N + g), (N + m) ** 2 + N) * 8
+    K, need = segment(60_000, 247, 26, 117)
+    assert K == 245 and need < 0.53e9 and 60_000 * (364**2 + 247) * 8 > 63e9
 
 
 def test_smoother_keeps_the_considered_weighting_before_the_calibration_starts():

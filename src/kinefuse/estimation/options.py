@@ -32,7 +32,8 @@ class EstimationOptions:
     smoother_passes: int = 5
     """``--method smoother``: Gauss-Newton passes over the whole trial at most (each a forward filter on the
     readings linearised at the current trajectory and a Rauch-Tung-Striebel backward pass); it stops earlier
-    when no state moves by more than ``step_tolerance`` posterior standard deviations"""
+    when no state moves by more than ``step_tolerance`` standard deviations of the pass's forward filter (at
+    least the smoothed ones); a last pass at the final trajectory gives the reported covariances"""
     step_tolerance: float = 0.1
     """stop iterating when the step, measured in prior standard deviations (``sqrt(δᵀ P̃⁻¹ δ)``), is below this
     (with the posterior at the prediction, the filter's default, also when the next step is predicted to be:

@@ -5,7 +5,10 @@ uses every reading of the trial, before and after it. The MAP trajectory is foun
 whole trial, each step an iterated Rauch-Tung-Striebel smoother (Bell 1994): a forward Kalman filter in which
 every frame's readings are linearised at the current trajectory (not at the frame's own prediction, as the
 filter must), then the backward RTS pass. The first trajectory is the filter's; passes stop when no state moves
-by more than ``step_tolerance`` posterior standard deviations, or after ``smoother_passes``.
+by more than ``step_tolerance`` standard deviations (the pass's filtered ones), or after ``smoother_passes``.
+These passes take only the smoothed means, in Bierman's form (:func:`rts_means`: products with each frame's
+update instead of the ``N x N`` factors and products of the RTS covariances); one more pass at the final
+trajectory, with the RTS covariances, gives the reported stds.
 
 Why it matters beyond smoothing: the filter linearises each frame once, at estimates that the frame's own noise
 has moved; along combinations that the readings determine only through curvature (a one-marker hand: the
@@ -18,21 +21,23 @@ carry through).
 Exponential-map coordinates are smoothed in a continuous representation (the filter's Grassia flips undone)
 and flipped back for reporting.
 
-Memory: the backward pass needs every frame's filtered covariance ``P`` (N x N, N states) and sensitivity to the
-held combinations ``D`` (N x g): ``T N (N + g)`` float64 in all, 0.6 GB for 20 s of ``fullbody`` at 60 Hz and
-32 GB for 10 minutes at 100 Hz. Up to ``STORE_BYTES`` the forward pass keeps them all. Beyond, it is checkpointed
+Memory: the backward pass needs every frame's filtered covariance ``P`` (N x N, N states) and, in the reporting
+pass, its sensitivity to the held combinations ``D`` (N x g), in a Gauss-Newton pass its update (``Bᵀ`` and
+``H``, N x m each for m reading rows, and ``L``, m x m): ``T max(N (N + g), (N + m)² + N)`` float64 in all,
+1.3 GB for 20 s of ``fullbody`` at 60 Hz (the reporting pass's alone would be 0.6 GB) and 64 GB for 10 minutes
+at 100 Hz. Up to ``STORE_BYTES`` the forward pass keeps them all. Beyond, it is checkpointed
 (Griewank's classic trade of time for memory): it keeps the state after every ``K``-th frame (``K`` about
 ``sqrt(T)``) and the covariances of one segment of ``K`` frames at a time, and the backward pass, on reaching a
 segment, runs the forward pass over it again from its checkpoint. The result is the same to the last bit (the
 pass is a function of that state and the trajectory); it costs one more forward pass per Gauss-Newton pass, and
-``2 sqrt(T) N (N + g)`` floats: 0.3 GB for those 10 minutes of fullbody. The means, ``(T, N)``, are kept whole.
+``2 sqrt(T)`` frames' worth: 0.52 GB for those 10 minutes of fullbody. The means, ``(T, N)``, are kept whole.
 :func:`run_smoother` refuses a trial that would need more than ``MAX_BYTES`` even so.
 """
 
 from __future__ import annotations
 
 import time as _time
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.linalg import solve_triangular
@@ -69,7 +74,7 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
     with threadpool_limits(1):
         layout = layout or build_layout(body, sensors, options, seen_in(readings))
         N = layout.size
-        segment, need = _segment(T, N, layout.G.shape[1])
+        segment, need = _segment(T, N, layout.G.shape[1], sum(s.tangent_dim for s in layout.sensors))
         if need > MAX_BYTES:
             raise SpecError(f"--method smoother: {T} frames of {N} states need {need / 1e9:.1f} GB for the "
                             f"covariances (the limit is {MAX_BYTES / 1e9:.0f} GB); use --method filter or a shorter "
@@ -101,9 +106,11 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
             frames.append(frame if tr.use_params else considered(frame, tr.X, P_beta)[0])
         ctx = _Context(layout, time, trace, frames, options, params_prior)
         changes: list[float] = []
-        for _ in range(passes):  # (the means only: the sensitivities D and the innovations feed only the report)
-            fwd = ctx.forward(nominal, tick, innovations=False, segment=segment, sensitivities=False)
-            smoothed, change = ctx.backward(fwd, nominal, tick, out=None)
+        # the Gauss-Newton passes: the means only (the sensitivities D and the innovations feed only the report),
+        # in Bierman's form, without the smoothed covariances (_Context.means)
+        for _ in range(passes):
+            fwd = ctx.forward(nominal, tick, innovations=False, segment=segment, sensitivities=False, gains=True)
+            smoothed, change = ctx.means(fwd, nominal, tick)
             del fwd  # (its covariances: never two passes' at once)
             changes.append(change)
             nominal = smoothed
@@ -141,10 +148,11 @@ def run_smoother(body: Body, sensors: tuple[Sensor, ...], time: np.ndarray, read
 # --------------------------------------------------------------------------------------------- internals
 
 
-def _segment(T: int, N: int, g: int) -> tuple[int, float]:
+def _segment(T: int, N: int, g: int, m: int = 0) -> tuple[int, float]:
     """``(K, bytes)``: the forward pass's segment length (0: every frame kept) and the memory its covariances and
-    sensitivities then take."""
-    per = float(N) * (N + g) * 8
+    sensitivities then take: a frame's ``P`` and ``D`` (``N x g``) in the reporting pass, its ``P`` and update
+    (``Bᵀ`` and ``H``, ``N x m`` each, ``L`` ``m x m``, ``m`` the frame's readings) in a Gauss-Newton pass."""
+    per = float(max(N * (N + g), N * N + 2 * N * m + m * m + N)) * 8
     if T * per <= min(STORE_BYTES, MAX_BYTES):
         return 0, T * per
     K = max(1, int(np.ceil(np.sqrt(T))))
@@ -208,8 +216,8 @@ class _Forward:
         self.nis = np.zeros(T)
         self.dof = np.zeros(T, int)
         self.innovation_sq: dict[str, float] = {}
-        # per frame ``(y, (Bᵀ, L), H)`` of its update (None each with no readings), where the pass is asked for them
-        # (:func:`relinearise_block`: the lag's frames, for the next block's :func:`rts_means`)
+        # ``(y, (Bᵀ, L), H)`` of each kept frame's update (None each with no readings), in the slots of P and D,
+        # where the pass is asked for them (:func:`rts_means`); read through :meth:`gains_at`
         self.gains: list | None = None
 
     def P_at(self, k: int) -> np.ndarray:
@@ -219,6 +227,14 @@ class _Forward:
     def D_at(self, k: int) -> np.ndarray:
         self._hold(k)
         return self.D[k - self.lo - self.keep]
+
+    def gains_at(self, k: int) -> tuple:
+        self._hold(k)
+        return self.gains[k - self.lo - self.keep]
+
+    def passed_at(self, k: int) -> Pass:
+        """Frame ``k`` as :func:`rts_means` takes it (a pass made with ``gains``)."""
+        return Pass(self.Xp[k], self.X[k], self.P_at(k), *self.gains_at(k))
 
     def _hold(self, k: int) -> None:
         if not self.lo + self.keep <= k < self.lo + self.K:
@@ -241,7 +257,7 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     returns ``((X, P, D) after the last frame, (X, P, D) after frame ``commit``, the forward pass over the
     frames after it as ``passed`` is)``: where the next block starts and the pass its RTS means are taken
     over."""
-    xs = rts_means(layout, time, passed)
+    xs = rts_means(passed, lambda j, v: transition_T(layout, v, time[j + 1] - time[j]))
     # position 0 is the frame before the block: its posterior is the start, and it has no readings here
     trace = [FrameTrace((), True, False, (), start[0])] + [FrameTrace((), True, False, (), x) for x in xs]
     ctx = _Context(layout, time, trace, [_Frame(layout, [], True)] + list(frames), options, start=start)
@@ -253,27 +269,35 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     # with a lag: the state after the block's first ``commit`` frames (where the next block starts), and the
     # linear pass over the frames after them, as the filter's pass the next block's RTS means are taken over
     at = (fwd.X[commit].copy(), fwd.P_at(commit).copy(), fwd.D_at(commit).copy())
-    rest = [Pass(fwd.Xp[j].copy(), fwd.X[j].copy(), fwd.P_at(j).copy(), *fwd.gains[j])
+    rest = [fwd.passed_at(j)._replace(Xp=fwd.Xp[j].copy(), X=fwd.X[j].copy(), P=fwd.P_at(j).copy())
             for j in range(commit + 1, len(frames) + 1)]
     return last, at, rest
 
 
-def rts_means(layout: StateLayout, time: np.ndarray, passed: list[Pass]) -> np.ndarray:
-    """The Rauch-Tung-Striebel smoothed means ``(J, N)`` over a pass of ``J`` frames (at ``time[1:]``), in
-    Bierman's form (the modified Bryson-Frazier smoother), which needs no factor of ``P̃``: with ``λ⁺`` for the
-    last frame zero, each frame back
+def rts_means(passed: Sequence[Pass], transition: Callable[[int, np.ndarray], np.ndarray],
+              visit: Callable[[int, np.ndarray, Pass], None] | None = None) -> np.ndarray:
+    """The Rauch-Tung-Striebel smoothed means ``(J, N)`` over a forward pass of ``J`` frames, in Bierman's form
+    (the modified Bryson-Frazier smoother), which needs no factor of ``P̃``: with ``λ⁺`` for the last frame zero,
+    each frame back
 
         x̂ₛ = X + P λ⁺,   λ⁻ = y + (I − K H)ᵀ λ⁺ = y + λ⁺ − Hᵀ L⁻ᵀ B λ⁺,   λ⁺ (the frame before) = Aᵀ λ⁻,
 
     where ``λ⁺ = Aᵀ P̃⁻¹ (x̂ₛ − X̃)`` of the next frame, ``P̃⁻¹ (X − X̃) = y`` and ``P̃⁻¹ P = (I − K H)ᵀ`` (``K = Bᵀ
     L⁻¹``): the RTS gain's ``P Aᵀ P̃⁻¹`` as products with ``B`` and ``H`` (``m N`` each), where the RTS form
-    factors every ``P̃`` (``N³ / 3``). The same means to rounding (``tests/test_relinearise.py``)."""
+    factors every ``P̃`` (``N³ / 3``). ``transition(j, v)``: ``Aᵀ v`` for the transition into frame ``j`` from the
+    one before (``A`` with the kinematic rows zero where the kinematic states were re-initialised there). The
+    same means to rounding (``tests/test_relinearise.py``). ``passed[j]`` is read once, in descending ``j``
+    (a checkpointed pass refills each segment once); ``visit(j, x̂ₛ, passed[j])`` is called then."""
     J = len(passed)
-    xs = np.empty((J, len(passed[-1].X)))
+    xs = None
     lam = None  # λ⁺ of frame j (None: zero)
     for j in range(J - 1, -1, -1):
         p = passed[j]
+        if xs is None:
+            xs = np.empty((J, len(p.X)))
         xs[j] = p.X if lam is None else p.X + p.P @ lam
+        if visit is not None:
+            visit(j, xs[j], p)
         if j == 0:
             break
         lm = np.zeros_like(p.X) if lam is None else lam.copy()
@@ -282,7 +306,7 @@ def rts_means(layout: StateLayout, time: np.ndarray, passed: list[Pass]) -> np.n
             if lam is not None:
                 lm -= p.H.T @ solve_triangular(L, Bt.T @ lam, lower=True, trans=1, check_finite=False)
             lm += p.y
-        lam = transition_T(layout, lm, time[j + 1] - time[j])
+        lam = transition(j, lm)
     return xs
 
 
@@ -334,7 +358,7 @@ class _Context:
         g = L.G.shape[1] if sensitivities else 0
         fw = _Forward(T, L.size, g, segment, keep)
         if gains:
-            fw.gains = [(None, None, None)] * T
+            fw.gains = [(None, None, None)] * len(fw.P)
         inn = {key: 0.0 for gr in self.groups for key, _ in gr} if innovations else None
         D = np.zeros((L.size, g)) if self.D0 is None or not sensitivities else self.D0.copy()
         state = (self.X0.copy(), self.P0.copy(), D)
@@ -360,6 +384,7 @@ class _Context:
         g = fw.D.shape[2]
         X, P, D = state
         for k in range(k0, k1):
+            gk = (None, None, None)  # (y, (Bᵀ, L), H) of the update, where asked for
             if k > 0:
                 X, P = self._predict(k, X, P)
                 D = self._A_rows(k, D)
@@ -378,8 +403,8 @@ class _Context:
                 # (HP is this frame's; P is too after a prediction, which makes a new array)
                 Bt, P = woodbury_posterior(P, HP, Lc, overwrite_hp=True, overwrite_prediction=k > 0)
                 X = X + Bt @ w
-                if fw.gains is not None and not again:  # X − X̃ = Bᵀ w = P̃ Hᵀ L⁻ᵀ w
-                    fw.gains[k] = (H.T @ solve_triangular(Lc, w, lower=True, trans=1), (Bt, Lc), H)
+                if fw.gains is not None:  # X − X̃ = Bᵀ w = P̃ Hᵀ L⁻ᵀ w
+                    gk = (H.T @ solve_triangular(Lc, w, lower=True, trans=1), (Bt, Lc), H)
                 if g and frame.use_params:
                     D = D - Bt @ solve_triangular(Lc, H @ D + frame.alpha_jacobian(xn), lower=True)
                 frame.forget()
@@ -393,12 +418,33 @@ class _Context:
                 fw.lo = k
             if k >= fw.keep:
                 fw.P[k - fw.lo - fw.keep], fw.D[k - fw.lo - fw.keep] = P, D
+                if fw.gains is not None:
+                    fw.gains[k - fw.lo - fw.keep] = gk
             if not again:
                 fw.X[k] = X
                 if fw.K < len(self.time) and (k + 1) % fw.K == 0 and k + 1 < len(self.time):
                     fw.starts[k + 1] = (X.copy(), P.copy(), D.copy())
             tick()
         return X, P, D
+
+    def means(self, fw: _Forward, nominal: np.ndarray, tick) -> tuple[np.ndarray, float]:
+        """The smoothed means over a forward pass made with ``gains`` (:func:`rts_means`: products with each
+        update, ``m N``, where :meth:`backward` factors and multiplies ``N x N`` matrices), and the largest move
+        from ``nominal`` in the pass's own filtered stds (which are at least the smoothed ones: :meth:`backward`
+        measures the reported pass's move in those)."""
+        n3, change = 3 * self.layout.n, [0.0]
+
+        def transition(k: int, v: np.ndarray) -> np.ndarray:  # Aᵀ v for the transition into frame k
+            if self.trace[k].reset:  # (A's kinematic rows zero there)
+                v[:n3] = 0.0
+            return transition_T(self.layout, v, self.time[k] - self.time[k - 1])
+
+        def visit(k: int, x: np.ndarray, p: Pass) -> None:
+            change[0] = max(change[0], _move(x, nominal[k], p.P))
+            tick()
+
+        xs = rts_means(_Passed(fw, len(self.time)), transition, visit)
+        return xs, change[0]
 
     def backward(self, fw: _Forward, nominal: np.ndarray, tick, out) -> tuple[np.ndarray, float]:
         """The RTS pass: smoothed means (and, with ``out``, the reported values, stds and ball covariances);
@@ -450,6 +496,19 @@ class _Context:
                 res_sq[key] += float(np.sum((r[sub] * frame.noise[sub]) ** 2))
                 res_n[key] += len(sub)
         return res_sq, res_n
+
+
+class _Passed(Sequence):
+    """A forward pass's frames as :func:`rts_means` reads them (:meth:`_Forward.passed_at`)."""
+
+    def __init__(self, fw: _Forward, T: int):
+        self.fw, self.T = fw, T
+
+    def __len__(self) -> int:
+        return self.T
+
+    def __getitem__(self, k):
+        return self.fw.passed_at(k)
 
 
 def _move(x: np.ndarray, x0: np.ndarray, P: np.ndarray) -> float:
