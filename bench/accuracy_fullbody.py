@@ -62,6 +62,20 @@ def main() -> None:
     end = np.array([res.value(n)[-1] - truth(n)[-1] for n in pos])
     print(f"marker placement RMS error: prior {1000 * np.sqrt(np.mean(prior ** 2)):.1f} mm, "
           f"end {1000 * np.sqrt(np.mean(end ** 2)):.1f} mm")
+    # per marker (the length of its placement error), and without the markers alone on their segment (a hand's
+    # FIN: its lever is what the filter's calibration drifts along, docs/error_bars.md)
+    markers = sorted({n.split(".")[0] for n in pos})
+    length = lambda e: {m: 1000 * np.sqrt(sum(e[pos.index(f"{m}.position.{c}")] ** 2 for c in "xyz"))  # noqa: E731
+                        for m in markers}
+    p0, p1 = length(prior), length(end)
+    worse = sorted((m for m in markers if p1[m] > p0[m]), key=lambda m: p0[m] - p1[m])
+    print(f"markers ending further from the truth than their prior: {len(worse)} of {len(markers)}: "
+          + ", ".join(f"{m} {p0[m]:.1f} -> {p1[m]:.1f} mm" for m in worse))
+    segment_of = {s.name: s.segment for s in model.sensors}
+    alone = [m for m in markers if sum(segment_of[o] == segment_of[m] for o in markers) == 1]
+    rest = [pos.index(n) for n in pos if n.split(".")[0] not in alone]
+    print(f"without the markers alone on their segment ({', '.join(alone)}): prior "
+          f"{1000 * np.sqrt(np.mean(prior[rest] ** 2)):.1f} mm, end {1000 * np.sqrt(np.mean(end[rest] ** 2)):.1f} mm")
     z = {n: float(np.sqrt(np.mean(((res.value(n) - truth(n)) / res.std(n))[late] ** 2))) for n in names}
     over = {n: round(v, 1) for n, v in sorted(z.items(), key=lambda kv: -kv[1]) if v > 2}
     print(f"parameters with error/std > 2: {len(over)} of {len(names)}: {over}")
