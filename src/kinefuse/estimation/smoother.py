@@ -37,7 +37,7 @@ pass is a function of that state and the trajectory); it costs one more forward 
 from __future__ import annotations
 
 import time as _time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.linalg import solve_triangular
