@@ -191,10 +191,10 @@ def test_a_forward_pass_keeps_updates_that_reproduce_its_means_and_covariances()
     """What the linearised forward pass keeps for :func:`rts_means` (a lag's frames, the smoother's Gauss-Newton
     passes): per frame ``y = P̃⁻¹ (X − X̃)`` and ``(Bᵀ, L)`` with ``P = P̃ − Bᵀ B``, ``P̃`` the pass's own
     prediction; checked on the arm linearised at a trajectory off its own estimates (the filter's, moved), with a
-    dropout of one sensor, and the means it gives against the textbook RTS means over the same pass."""
+    dropout of one sensor and a re-initialisation of the kinematic states (as after a divergence), and the
+    smoother's means from it (:meth:`_Context.means`) against the textbook RTS means over the same pass."""
     from kinefuse.estimation.filter import FrameTrace, _Frame, build_layout, run_filter
-    from kinefuse.estimation.smoother import _Context, _Passed, rts_means
-    from kinefuse.estimation.process import predict_rows
+    from kinefuse.estimation.smoother import _Context
 
     model = load_model("arm7")
     sim = simulate(model, SimOptions(duration=1.0, rate=40.0, seed=3))
@@ -207,19 +207,21 @@ def test_a_forward_pass_keeps_updates_that_reproduce_its_means_and_covariances()
     frames = [_Frame(layout, [(i, rd[i][k]) for i in tr.used], True) for k, tr in enumerate(trace)]
     rng = np.random.default_rng(1)
     nominal = np.array([tr.X for tr in trace]) + rng.normal(size=(len(trace), layout.size)) * 1e-3
-    trace = [FrameTrace(tr.used, True, False, (), tr.X) for tr in trace]
+    reset = 25  # the kinematic states re-initialised from their prior before this frame's update
+    trace = [FrameTrace(tr.used, True, k == reset, (), tr.X) for k, tr in enumerate(trace)]
     ctx = _Context(layout, sim.time, trace, frames, opts)
     fw = ctx.forward(nominal, lambda k=1: None, innovations=False, gains=True)
     Pp = [None] + [ctx._predict(k, fw.X[k - 1], fw.P_at(k - 1))[1] for k in range(1, len(trace))]
     for k in range(1, len(trace)):
-        y, gain, _ = fw.gains_at(k)
+        y, (Bt, _), _ = fw.gains_at(k)
         np.testing.assert_allclose(fw.Xp[k] + Pp[k] @ y, fw.X[k], rtol=0, atol=1e-10)
-        Bt = gain[0]
         np.testing.assert_allclose(Pp[k] - Bt @ Bt.T, fw.P_at(k), rtol=0, atol=1e-10 * np.max(np.abs(Pp[k])))
-    xs = rts_means(_Passed(fw, len(trace)), lambda k, v: predict_rows(layout, np.eye(layout.size),
-                                                                      sim.time[k] - sim.time[k - 1]).T @ v)
+    xs, change = ctx.means(fw, nominal, lambda k=1: None)
     ref = [fw.X[-1]]
-    for k in range(len(trace) - 2, -1, -1):
-        AP = predict_rows(layout, fw.P_at(k), sim.time[k + 1] - sim.time[k])
+    for k in range(len(trace) - 2, -1, -1):  # x + (A P)ᵀ P̃⁻¹ (x̂ₛ − x̃), A with zero kinematic rows at the reset
+        AP = ctx._A_rows(k + 1, fw.P_at(k))
         ref.insert(0, fw.X[k] + AP.T @ np.linalg.solve(Pp[k + 1], ref[0] - fw.Xp[k + 1]))
-    assert np.max(np.abs(xs - np.array(ref))) < 1e-8 * np.max(np.abs(ref))
+    ref = np.array(ref)
+    assert np.max(np.abs(xs - ref)) < 1e-8 * np.max(np.abs(ref))
+    sd = np.sqrt(np.array([np.diag(fw.P_at(k)) for k in range(len(trace))]))
+    assert change == pytest.approx(np.max(np.abs(xs - nominal) / sd), rel=1e-12)
