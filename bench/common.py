@@ -18,8 +18,11 @@ def option_value(text: str) -> bool | int | float | str:
 
 def relinearise_options(setting: str):
     """The :class:`~kinefuse.estimation.options.EstimationOptions` of a setting ``B`` (``relinearise = B``; 0: the
-    plain filter) or ``B+L`` (with ``relinearise_lag = L``)."""
+    plain filter) or ``B+L`` (with ``relinearise_lag = L``), either with a trailing ``c`` for
+    ``relinearise_step = "chord"``."""
     from kinefuse.estimation.options import EstimationOptions
 
-    block, _, lag = setting.partition("+")
-    return EstimationOptions(relinearise=int(block), relinearise_lag=int(lag or 0))
+    chord = setting.endswith("c")
+    block, _, lag = setting.removesuffix("c").partition("+")
+    return EstimationOptions(relinearise=int(block), relinearise_lag=int(lag or 0),
+                             relinearise_step="chord" if chord else "kalman")

@@ -2,7 +2,8 @@
 
     python bench/speed_relinearise.py [--model fullbody] [--seconds 10] [--rate 60] [--rounds 5] [--settings 0,25,25+10,25+25]
 
-A setting ``B+L`` is ``relinearise = B`` with ``relinearise_lag = L`` (``0``: the plain filter). Simulated data
+A setting ``B+L`` is ``relinearise = B`` with ``relinearise_lag = L`` (``0``: the plain filter); a trailing ``c``
+(``50+25c``) takes ``relinearise_step = "chord"``. Simulated data
 (seed 1, calibration drawn from its priors), one BLAS thread, the estimator loop only
 (``summary['frames_per_second']``). The settings are run in turn, ``--rounds`` times (interleaved, so that a slow
 spell of the machine hits them all), and each one's best round is reported, with its ratio to the first

@@ -72,6 +72,47 @@ def test_on_a_linear_model_relinearising_changes_nothing():
         np.testing.assert_allclose(relin.final[1], plain.final[1], rtol=1e-6, atol=1e-15)
 
 
+def test_on_a_linear_model_the_chord_step_changes_nothing_and_is_taken(monkeypatch):
+    """``relinearise_step = "chord"``: on readings linear in the state the chord step's Hessian is the true one, so
+    the step is the block's MAP, which the filter already has: the estimates and stds are the filter's, and every
+    block takes the chord step (none falls back to the Kalman pass)."""
+    from kinefuse.estimation import smoother
+
+    model = slider_model()
+    sim = simulate(model, SimOptions(duration=2.0, rate=50.0, seed=3))
+    plain = _run(model, sim, outlier_probability=0.0)
+    steps = []
+    chord_step = smoother._chord_step
+    monkeypatch.setattr(smoother, "_chord_step", lambda *a: steps.append(chord_step(*a)) or steps[-1])
+    for lag in (0, 3, 11):
+        relin = _run(model, sim, outlier_probability=0.0, relinearise=7, relinearise_lag=lag,
+                     relinearise_step="chord")
+        np.testing.assert_allclose(relin.std, plain.std, rtol=1e-6)
+        assert np.max(np.abs(relin.mean - plain.mean) / plain.std) < 1e-5
+        np.testing.assert_allclose(relin.final[1], plain.final[1], rtol=1e-6, atol=1e-15)
+    assert len(steps) > 20 and all(step is not None for step in steps)
+
+
+def test_the_chord_step_falls_back_to_the_kalman_pass_where_it_would_overshoot(monkeypatch):
+    """Simulated fullbody, 4 s at 60 Hz, blocks of 25 with a lag of 25 relinearised by chord steps: in the first
+    blocks the filter's linearisation is still far off and the chord steps overshoot (without the fallback
+    ``forearm_r.offset.z`` ends 224 mm off, measured 2026-12-15); with it (a block whose step moves its last state
+    more than CHORD_FALLBACK of the filter's stds takes the Kalman pass) it ends 1.9 mm off."""
+    from kinefuse.estimation import smoother
+
+    model = load_model("fullbody")
+    sim = simulate(model, SimOptions(duration=4.0, rate=60.0, seed=1))
+    name = "forearm_r.offset.z"
+    truth = sim.truth[:, sim.truth_columns.index(name)]
+    late = sim.time >= 2.0
+    err = {}
+    for fallback in (np.inf, smoother.CHORD_FALLBACK):
+        monkeypatch.setattr(smoother, "CHORD_FALLBACK", fallback)
+        out = _run(model, sim, relinearise=25, relinearise_lag=25, relinearise_step="chord")
+        err[fallback] = np.max(np.abs(out.mean[:, out.names.index(name)] - truth)[late])
+    assert err[np.inf] > 0.1 and err[smoother.CHORD_FALLBACK] < 0.01, err
+
+
 def test_the_arm_starts_honest_with_relinearising():
     """Clean arm7, seed 6: without it the parameters' error/std is about 3.5 at 1-2 s; with ``relinearise = 10``
     below 2, and no worse at the end."""
@@ -121,13 +162,18 @@ def test_a_lag_brings_the_hand_levers_drift_to_the_smoothers():
         late = sim.time >= 10.0
         truth = sim.truth[:, sim.truth_columns.index(name)]
         z, end = {}, {}
-        for lag in (0, 25):
-            out = _run(model, sim, relinearise=25, relinearise_lag=lag)
+        for lag in (0, 25, "chord"):
+            step = "chord" if lag == "chord" else "kalman"
+            out = _run(model, sim, relinearise=25, relinearise_lag=25 if lag == "chord" else lag,
+                       relinearise_step=step)
             e = out.mean[:, out.names.index(name)] - truth
             z[lag] = float(np.sqrt(np.mean((e / out.std[:, out.names.index(name)])[late] ** 2)))
             end[lag] = float(e[-1])
         assert z[0] > 2.4 and end[0] > 0.008, (seed, z, end)  # the drift left without the lag
         assert z[25] < 0.65 * z[0] and z[25] < 2.5 and end[25] < 0.65 * end[0], (seed, z, end)
+        # chord steps (25 + 25): the means as the Kalman pass's (+6.2 / +3.6 mm), the stds the filter's (1.7 mm
+        # against 3.0: error/std 3.07 / 2.09)
+        assert abs(end["chord"]) < 0.65 * end[0] and abs(end["chord"]) < 0.008, (seed, z, end)
 
 
 def test_the_option_is_checked():
@@ -141,6 +187,14 @@ def test_the_option_is_checked():
         EstimationOptions(relinearise=-1)
     with pytest.raises(SpecError, match="relinearise"):
         parse_options({"relinearise": 2.5}, "config.toml")
+    assert parse_options({"relinearise": 25, "relinearise_step": "chord"}).relinearise_step == "chord"
+    assert EstimationOptions().relinearise_step == "kalman"
+    with pytest.raises(SpecError, match=r"config.toml.*relinearise_step.*must be kalman or chord, got 'newton'"):
+        parse_options({"relinearise": 25, "relinearise_step": "newton"}, "config.toml")
+    with pytest.raises(SpecError, match="relinearise_step: must be kalman or chord"):
+        EstimationOptions(relinearise=25, relinearise_step="Chord")
+    with pytest.raises(SpecError, match="relinearise_step: needs relinearise"):
+        EstimationOptions(relinearise_step="chord")
 
 
 def test_the_rts_means_without_factoring_the_predictions_are_the_rts_means():

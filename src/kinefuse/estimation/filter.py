@@ -99,6 +99,7 @@ class Pass(NamedTuple):
     y: np.ndarray | None  # P̃⁻¹ (X − X̃) (None: no readings, X = X̃)
     gain: tuple[np.ndarray, np.ndarray] | None  # (Bᵀ, L) of the posterior, L in its lower triangle
     H: np.ndarray | None  # the whitened Jacobian the posterior was made with
+    D: np.ndarray | None = None  # the posterior's sensitivities to the held combinations (not read by rts_means)
 
 
 def build_layout(body: Body, sensors: tuple[Sensor, ...], options: EstimationOptions,
@@ -522,7 +523,7 @@ def run_filter(
                     block = None  # (a block with this frame is left as the filter has it)
                 else:
                     frames.append(frame)
-                    passes.append(Pass(X_pred, X, P, res.y, res.gain, res.H if frame.m else None))
+                    passes.append(Pass(X_pred, X, P, res.y, res.gain, res.H if frame.m else None, D))
                     if len(frames) == options.relinearise + options.relinearise_lag:
                         from .smoother import relinearise_block  # (the smoother's step, on this block)
 

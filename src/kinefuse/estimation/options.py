@@ -102,6 +102,22 @@ class EstimationOptions:
     lag do as well (the hand lever +8.7, +3.1, +5.4 mm; fullbody over 60 s 4.2 mm, 10 beyond 2 stds) at 2.2-2.3
     times the filter's time (2.67 before), about 230 frames/s. On arm7 it changes little (``python
     bench/accuracy_relinearise.py``). Measured 2026-12-15; docs/error_bars.md"""
+    relinearise_step: str = "kalman"
+    """experimental, with ``relinearise``: how a block is relinearised. ``kalman`` (the default): a forward
+    Kalman pass with every frame's readings linearised at the block's smoothed trajectory (a Gauss-Newton step
+    of the block's MAP problem: new means and new covariances). ``chord``: only the means are solved again, by a
+    chord step of that problem, the filter's own gains and covariances kept (its Hessian, the gradient at the
+    smoothed trajectory; the same fixed point): ``m N + N²`` a frame instead of a Kalman update. Where the
+    chord step moves the block's last state more than :data:`.smoother.CHORD_FALLBACK` of the filter's stds
+    (in the first blocks, while the filter's linearisation is still far off, chord steps overshoot), the block
+    takes the Kalman pass instead. The means come out as good as the Kalman pass's, the stds stay the filter's:
+    on the hand lever (``bench/accuracy_hand_lever.py``, 25 + 25, seeds 1-3) the wrist centre ends +6.2, +3.6,
+    +3.8 mm off after 20 s with error/std 3.1, 2.1, 1.8 (``kalman``: +8.9, +3.2, +5.3 mm, 2.3, 1.3, 1.3; the
+    plain filter +40 mm, 17); fullbody over 60 s ends with placements 4.1 mm off (``kalman`` 4.2, the plain
+    filter 11.5) and 11 of 159 parameters beyond 2 stds (``kalman`` 10), at 1.35-1.39 times the filter's time
+    instead of 2.16-2.60 (``python bench/speed_relinearise.py --settings 0,50+25,50+25c,25+25,25+25c``, measured
+    2026-12-15; a setting's trailing ``c`` is this option). So: the calibration's values nearly as the smoother's at real-time
+    speed, its error bars as overconfident as the plain filter's (docs/error_bars.md)"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
@@ -161,6 +177,11 @@ class EstimationOptions:
         if self.relinearise_lag and not self.relinearise:
             raise SpecError("estimation option relinearise_lag: needs relinearise (the block size) too; got "
                             f"relinearise_lag = {self.relinearise_lag} with relinearise = 0")
+        if self.relinearise_step not in ("kalman", "chord"):
+            raise SpecError(f"estimation option relinearise_step: must be kalman or chord, got {self.relinearise_step!r}")
+        if self.relinearise_step != "kalman" and not self.relinearise:
+            raise SpecError("estimation option relinearise_step: needs relinearise (the block size) too; got "
+                            f"relinearise_step = {self.relinearise_step} with relinearise = 0")
         if not (isinstance(self.static_weight, (int, float)) and math.isfinite(self.static_weight)
                 and self.static_weight > 0):
             raise SpecError(f"estimation option static_weight: must be a positive number, got {self.static_weight!r}")
@@ -196,6 +217,10 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
         elif key == "calibration":
             if value not in ("all", "sensors", "off"):
                 raise w.err(key, f"must be all, sensors or off, got {value!r}")
+            values[key] = value
+        elif key == "relinearise_step":
+            if value not in ("kalman", "chord"):
+                raise w.err(key, f"must be kalman or chord, got {value!r}")
             values[key] = value
         elif key in _INT_FIELDS:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:

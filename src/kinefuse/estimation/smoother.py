@@ -234,7 +234,7 @@ class _Forward:
 
     def passed_at(self, k: int) -> Pass:
         """Frame ``k`` as :func:`rts_means` takes it (a pass made with ``gains``)."""
-        return Pass(self.Xp[k], self.X[k], self.P_at(k), *self.gains_at(k))
+        return Pass(self.Xp[k], self.X[k], self.P_at(k), *self.gains_at(k), self.D_at(k))
 
     def _hold(self, k: int) -> None:
         if not self.lo + self.keep <= k < self.lo + self.K:
@@ -258,6 +258,13 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     frames after it as ``passed`` is)``: where the next block starts and the pass its RTS means are taken
     over."""
     xs = rts_means(passed, lambda j, v: transition_T(layout, v, time[j + 1] - time[j]))
+    if options.relinearise_step == "chord":
+        out = _chord_step(layout, time, frames, passed, start, xs)
+        if out is not None:
+            last = (out[-1].X, out[-1].P, out[-1].D)
+            if commit is None:
+                return last
+            return last, (out[commit - 1].X, out[commit - 1].P, out[commit - 1].D), out[commit:]
     # position 0 is the frame before the block: its posterior is the start, and it has no readings here
     trace = [FrameTrace((), True, False, (), start[0])] + [FrameTrace((), True, False, (), x) for x in xs]
     ctx = _Context(layout, time, trace, [_Frame(layout, [], True)] + list(frames), options, start=start)
@@ -269,9 +276,44 @@ def relinearise_block(layout: StateLayout, time: np.ndarray, frames: list[_Frame
     # with a lag: the state after the block's first ``commit`` frames (where the next block starts), and the
     # linear pass over the frames after them, as the filter's pass the next block's RTS means are taken over
     at = (fwd.X[commit].copy(), fwd.P_at(commit).copy(), fwd.D_at(commit).copy())
-    rest = [fwd.passed_at(j)._replace(Xp=fwd.Xp[j].copy(), X=fwd.X[j].copy(), P=fwd.P_at(j).copy())
+    rest = [fwd.passed_at(j)._replace(Xp=fwd.Xp[j].copy(), X=fwd.X[j].copy(), P=fwd.P_at(j).copy(),
+                                      D=fwd.D_at(j).copy())
             for j in range(commit + 1, len(frames) + 1)]
     return last, at, rest
+
+
+CHORD_FALLBACK = 3.0
+"""``relinearise_step = "chord"``: a block whose chord step moves its last state more than this many of the
+filter's stds there takes the Kalman pass instead. Measured on simulated fullbody (25 + 25, 2026-12-15): the
+chord steps of the first blocks moved it 7.7 to 127 stds and overshot (``forearm_r.offset.z`` 177 mm off within
+5 s), those after the calibration had settled 0.3 to 1.8"""
+
+
+def _chord_step(layout: StateLayout, time: np.ndarray, frames: list[_Frame], passed: list[Pass],
+                start: tuple[np.ndarray, np.ndarray, np.ndarray], xs: np.ndarray) -> list[Pass] | None:
+    """The block's means by one chord step of its MAP problem linearised at the smoothed trajectory ``xs``: the
+    Hessian the filter's (its gains and covariances, kept), the gradient at ``xs``. Per frame, from the frame
+    before, ``x̃ = A x`` and ``x = x̃ + P (Hₛᵀ rₛ − Hᵀ H (x̃ − xₛ))``, with ``rₛ, Hₛ`` the readings' whitened
+    residuals and Jacobian at ``xₛ`` and ``H, P`` the filter's: the minimum of the filter's quadratic model of the
+    frame (``P⁻¹ = P̃⁻¹ + Hᵀ H``) with its gradient moved to that of the readings at ``xₛ``. Its fixed point is the
+    block's MAP. Returns the block's frames as :class:`.filter.Pass` (new means, the filter's covariances, gains
+    and sensitivities; ``y = P̃⁻¹ (x − x̃) = (I − K H)ᵀ v`` for the next block's :func:`rts_means`), or None where
+    the step moves the last state more than :data:`CHORD_FALLBACK` of its stds."""
+    X = start[0]
+    out = []
+    for j, (frame, p) in enumerate(zip(frames, passed)):
+        Xp = predict_rows(layout, X, time[j + 1] - time[j])
+        if p.gain is None:  # (no readings: the prediction)
+            X, y = Xp, None
+        else:
+            r, Hs = frame.measure(xs[j])
+            frame.forget()
+            v = Hs.T @ r - p.H.T @ (p.H @ (Xp - xs[j]))
+            X = Xp + p.P @ v
+            Bt, L = p.gain
+            y = v - p.H.T @ solve_triangular(L, Bt.T @ v, lower=True, trans=1, check_finite=False)
+        out.append(p._replace(Xp=Xp, X=X, y=y))
+    return out if _move(X, passed[-1].X, passed[-1].P) <= CHORD_FALLBACK else None
 
 
 def rts_means(passed: Sequence[Pass], transition: Callable[[int, np.ndarray], np.ndarray],
