@@ -116,8 +116,8 @@ class EstimationOptions:
     plain filter +40 mm, 17); fullbody over 60 s ends with placements 4.1 mm off (``kalman`` 4.2, the plain
     filter 11.5) and 11 of 159 parameters beyond 2 stds (``kalman`` 10), at 1.35-1.39 times the filter's time
     instead of 2.16-2.60 (``python bench/speed_relinearise.py --settings 0,50+25,50+25c,25+25,25+25c``, measured
-    2026-12-15; a setting's trailing ``c`` is this option). So: the calibration's values nearly as the smoother's at real-time
-    speed, its error bars as overconfident as the plain filter's (docs/error_bars.md)"""
+    2026-12-15; a setting's trailing ``c`` is this option). So: the calibration's values nearly as the
+    smoother's at real-time speed, its error bars as overconfident as the plain filter's (docs/error_bars.md)"""
     outlier_probability: float = 1e-6
     """a reading is rejected as an outlier (mislabelled marker, glitch) when its normalised innovation
     squared under the predicted covariance exceeds the chi-square quantile ``1 - outlier_probability`` for
@@ -178,7 +178,8 @@ class EstimationOptions:
             raise SpecError("estimation option relinearise_lag: needs relinearise (the block size) too; got "
                             f"relinearise_lag = {self.relinearise_lag} with relinearise = 0")
         if self.relinearise_step not in ("kalman", "chord"):
-            raise SpecError(f"estimation option relinearise_step: must be kalman or chord, got {self.relinearise_step!r}")
+            raise SpecError("estimation option relinearise_step: must be kalman or chord, got "
+                            f"{self.relinearise_step!r}")
         if self.relinearise_step != "kalman" and not self.relinearise:
             raise SpecError("estimation option relinearise_step: needs relinearise (the block size) too; got "
                             f"relinearise_step = {self.relinearise_step} with relinearise = 0")
