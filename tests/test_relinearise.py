@@ -195,6 +195,8 @@ def test_the_option_is_checked():
         EstimationOptions(relinearise=25, relinearise_step="Chord")
     with pytest.raises(SpecError, match="relinearise_step: needs relinearise"):
         EstimationOptions(relinearise_step="chord")
+    with pytest.raises(SpecError, match=r"^config.toml: estimation option relinearise_step: needs relinearise"):
+        parse_options({"relinearise_step": "chord"}, "config.toml")
 
 
 def test_the_rts_means_without_factoring_the_predictions_are_the_rts_means():

@@ -239,4 +239,7 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
                 raise w.err(key, f"must be below 1 (0: no gate), got {value!r}")
         else:
             values[key] = number(w, table, key, positive=True)
-    return replace(base or EstimationOptions(), **values)
+    try:  # (the checks between options, which the dataclass makes: named with the file too)
+        return replace(base or EstimationOptions(), **values)
+    except SpecError as e:
+        raise SpecError(f"{source}: {e}") from None
