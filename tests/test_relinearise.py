@@ -187,6 +187,9 @@ def test_the_option_is_checked():
         EstimationOptions(relinearise=-1)
     with pytest.raises(SpecError, match="relinearise"):
         parse_options({"relinearise": 2.5}, "config.toml")
+    assert parse_options({"relinearise": 0, "relinearise_lag": 0}, "config.toml").relinearise == 0  # (off)
+    with pytest.raises(SpecError, match=r"config.toml: estimation.relinearise_lag: must be a whole number >= 0"):
+        parse_options({"relinearise": 25, "relinearise_lag": -1}, "config.toml")
     assert parse_options({"relinearise": 25, "relinearise_step": "chord"}).relinearise_step == "chord"
     assert EstimationOptions().relinearise_step == "kalman"
     with pytest.raises(SpecError, match=r"config.toml.*relinearise_step.*must be kalman or chord, got 'newton'"):

@@ -192,6 +192,7 @@ class EstimationOptions:
 
 
 _INT_FIELDS = {"max_iterations", "divergence_frames", "smoother_passes", "relinearise", "relinearise_lag"}
+_OFF_AT_ZERO = {"relinearise", "relinearise_lag"}  # (of those, 0 is a value: off)
 
 
 def parse_options(table: dict[str, Any], source: str = "<options>", base: EstimationOptions | None = None
@@ -224,8 +225,10 @@ def parse_options(table: dict[str, Any], source: str = "<options>", base: Estima
                 raise w.err(key, f"must be kalman or chord, got {value!r}")
             values[key] = value
         elif key in _INT_FIELDS:
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise w.err(key, f"must be a positive integer, got {value!r}")
+            least = 0 if key in _OFF_AT_ZERO else 1
+            if not isinstance(value, int) or isinstance(value, bool) or value < least:
+                raise w.err(key, f"must be a whole number >= {least}, got {value!r}" if least == 0 else
+                            f"must be a positive integer, got {value!r}")
             values[key] = value
         elif key in ("offset_drift", "sensor_drift"):
             values[key] = number(w, table, key, nonneg=True)
