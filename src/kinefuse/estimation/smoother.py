@@ -310,8 +310,7 @@ def _chord_step(layout: StateLayout, time: np.ndarray, frames: list[_Frame], pas
             frame.forget()
             v = Hs.T @ r - p.H.T @ (p.H @ (Xp - xs[j]))
             X = Xp + p.P @ v
-            Bt, L = p.gain
-            y = v - p.H.T @ solve_triangular(L, Bt.T @ v, lower=True, trans=1, check_finite=False)
+            y = _past_update(p, v)
         out.append(p._replace(Xp=Xp, X=X, y=y))
     return out if _move(X, passed[-1].X, passed[-1].P) <= CHORD_FALLBACK else None
 
@@ -342,14 +341,21 @@ def rts_means(passed: Sequence[Pass], transition: Callable[[int, np.ndarray], np
             visit(j, xs[j], p)
         if j == 0:
             break
-        lm = np.zeros_like(p.X) if lam is None else lam.copy()
+        if lam is None:
+            lm = np.zeros_like(p.X)
+        else:
+            lm = lam.copy() if p.gain is None else _past_update(p, lam)
         if p.gain is not None:
-            Bt, L = p.gain
-            if lam is not None:
-                lm -= p.H.T @ solve_triangular(L, Bt.T @ lam, lower=True, trans=1, check_finite=False)
             lm += p.y
         lam = transition(j, lm)
     return xs
+
+
+def _past_update(p: Pass, v: np.ndarray) -> np.ndarray:
+    """``(I − K H)ᵀ v = v − Hᵀ L⁻ᵀ B v`` for frame ``p``'s update (``P̃⁻¹ P v``; ``K = Bᵀ L⁻¹``), a new array: what
+    :func:`rts_means` carries back through a frame, and a chord step's ``P̃⁻¹ (x − x̃)``."""
+    Bt, L = p.gain
+    return v - p.H.T @ solve_triangular(L, Bt.T @ v, lower=True, trans=1, check_finite=False)
 
 
 class _Context:
