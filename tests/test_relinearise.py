@@ -237,11 +237,8 @@ def test_the_rts_means_without_factoring_the_predictions_are_the_rts_means():
             X, P = res.X, res.P
         P_pred.append(Pp)
     xs = rts_means(passed, lambda j, v: transition_T(layout, v, time[j + 1] - time[j]))
-    ref = [passed[-1].X]
-    for j in range(len(passed) - 2, -1, -1):
-        AP = predict_rows(layout, passed[j].P, time[j + 2] - time[j + 1])
-        ref.insert(0, passed[j].X + AP.T @ np.linalg.solve(P_pred[j + 1], ref[0] - passed[j + 1].Xp))
-    ref = np.array(ref)
+    ref = _textbook_rts_means([p.X for p in passed], [p.Xp for p in passed], P_pred,
+                              lambda j: predict_rows(layout, passed[j].P, time[j + 2] - time[j + 1]))
     assert np.max(np.abs(xs - ref)) < 1e-9 * np.max(np.abs(ref))
     assert np.max(np.abs(xs - np.array([p.X for p in passed]))) > 1e-3  # (the smoothing moved them)
 
@@ -276,11 +273,18 @@ def test_a_forward_pass_keeps_updates_that_reproduce_its_means_and_covariances()
         np.testing.assert_allclose(fw.Xp[k] + Pp[k] @ y, fw.X[k], rtol=0, atol=1e-10)
         np.testing.assert_allclose(Pp[k] - Bt @ Bt.T, fw.P_at(k), rtol=0, atol=1e-10 * np.max(np.abs(Pp[k])))
     xs, change = ctx.means(fw, nominal, lambda k=1: None)
-    ref = [fw.X[-1]]
-    for k in range(len(trace) - 2, -1, -1):  # x + (A P)ᵀ P̃⁻¹ (x̂ₛ − x̃), A with zero kinematic rows at the reset
-        AP = ctx._A_rows(k + 1, fw.P_at(k))
-        ref.insert(0, fw.X[k] + AP.T @ np.linalg.solve(Pp[k + 1], ref[0] - fw.Xp[k + 1]))
-    ref = np.array(ref)
+    # (A with zero kinematic rows at the reset)
+    ref = _textbook_rts_means(fw.X, fw.Xp, Pp, lambda k: ctx._A_rows(k + 1, fw.P_at(k)))
     assert np.max(np.abs(xs - ref)) < 1e-8 * np.max(np.abs(ref))
     sd = np.sqrt(np.array([np.diag(fw.P_at(k)) for k in range(len(trace))]))
     assert change == pytest.approx(np.max(np.abs(xs - nominal) / sd), rel=1e-12)
+
+
+def _textbook_rts_means(X, Xp, Pp, A_P) -> np.ndarray:
+    """The Rauch-Tung-Striebel means ``x_k + (A P_k)ᵀ P̃_{k+1}⁻¹ (x̂ₛ_{k+1} − x̃_{k+1})`` from the last frame back,
+    each prediction's covariance ``Pp[k]`` solved against: what the Bierman form is checked against. ``A_P(k)``:
+    ``A P_k`` for the transition from frame ``k`` to ``k + 1``."""
+    ref = [X[-1]]
+    for k in range(len(X) - 2, -1, -1):
+        ref.insert(0, X[k] + A_P(k).T @ np.linalg.solve(Pp[k + 1], ref[0] - Xp[k + 1]))
+    return np.array(ref)
